@@ -1,0 +1,1 @@
+//! The HINT method: motion data, canonical space, text, VAE, denoiser, training, generation.

@@ -1,0 +1,1 @@
+//! Neural-network layers built from autograd ops, the optimiser and checkpoints.
