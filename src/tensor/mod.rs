@@ -10,6 +10,7 @@
 //! C channels, N persons, H history frames, K future frames, D feature width.
 
 pub mod gemm;
+pub mod kernels;
 pub mod ops;
 pub mod rng;
 

@@ -1,0 +1,304 @@
+//! Elementwise activations and their derivatives: GELU with the exact Gaussian
+//! CDF (`x·Φ(x)`, via [`erf`]), GELU with the tanh approximation, and SiLU
+//! (`x·σ(x)`, the activation of the diffusion timestep embedding).
+//!
+//! Slice kernels read `x` and write `y` of the same length; the backward
+//! kernels read `x` and `dy` and write `dx = dy ⊙ f'(x)`. Large slices are
+//! split into fixed chunks over rayon; each value depends only on its input,
+//! so the bits never depend on the thread count.
+
+use super::for_each_chunk;
+
+/// `2/√π`.
+const TWO_OVER_SQRT_PI: f32 = std::f32::consts::FRAC_2_SQRT_PI;
+/// `1/√(2π)`, the standard normal density at 0.
+const INV_SQRT_2PI: f32 = 0.398_942_3;
+/// `√(2/π)`, the scale inside the tanh approximation of GELU.
+const SQRT_2_OVER_PI: f32 = 0.797_884_6;
+/// The cubic coefficient of the tanh approximation of GELU.
+const GELU_TANH_CUBIC: f32 = 0.044_715;
+
+/// The error function, accurate to about 1e-7 absolute everywhere and a few
+/// ulps relative near zero.
+///
+/// Near zero (`|x| < 0.5`) it sums the Maclaurin series
+/// `erf x = 2/√π · Σ (-1)ⁿ x²ⁿ⁺¹ / (n!(2n+1))` to seven terms (truncation below
+/// 1e-9 relative), which keeps the relative error small where `erf x ≈ x`.
+/// Further out it uses `1 - erfc |x|` with the Chebyshev-fitted form
+/// `erfc z ≈ t·exp(-z² + P(t))`, `t = 1/(1 + z/2)`, from Numerical Recipes
+/// (relative error of `erfc` below 1.2e-7).
+pub fn erf(x: f32) -> f32 {
+    let ax = x.abs();
+    if ax < 0.5 {
+        let z = x * x;
+        let p = 1.0
+            + z * (-1.0 / 3.0
+                + z * (1.0 / 10.0
+                    + z * (-1.0 / 42.0
+                        + z * (1.0 / 216.0 + z * (-1.0 / 1320.0 + z * (1.0 / 9360.0))))));
+        return TWO_OVER_SQRT_PI * x * p;
+    }
+    if ax >= 9.0 {
+        return 1.0f32.copysign(x);
+    }
+    let t = 1.0 / (1.0 + 0.5 * ax);
+    let p = -1.265_512_2
+        + t * (1.000_023_7
+            + t * (0.374_091_96
+                + t * (0.096_784_18
+                    + t * (-0.186_288_06
+                        + t * (0.278_868_07
+                            + t * (-1.135_204
+                                + t * (1.488_515_9 + t * (-0.822_152_23 + t * 0.170_872_77))))))));
+    let erfc = t * (-ax * ax + p).exp();
+    (1.0 - erfc).copysign(x)
+}
+
+#[inline]
+fn gelu_erf_one(x: f32) -> f32 {
+    0.5 * x * (1.0 + erf(x * std::f32::consts::FRAC_1_SQRT_2))
+}
+
+#[inline]
+fn gelu_erf_grad(x: f32) -> f32 {
+    let cdf = 0.5 * (1.0 + erf(x * std::f32::consts::FRAC_1_SQRT_2));
+    cdf + x * INV_SQRT_2PI * (-0.5 * x * x).exp()
+}
+
+#[inline]
+fn gelu_tanh_one(x: f32) -> f32 {
+    let u = SQRT_2_OVER_PI * (x + GELU_TANH_CUBIC * x * x * x);
+    0.5 * x * (1.0 + u.tanh())
+}
+
+#[inline]
+fn gelu_tanh_grad(x: f32) -> f32 {
+    let u = SQRT_2_OVER_PI * (x + GELU_TANH_CUBIC * x * x * x);
+    let t = u.tanh();
+    let du = SQRT_2_OVER_PI * (1.0 + 3.0 * GELU_TANH_CUBIC * x * x);
+    0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * du
+}
+
+#[inline]
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+#[inline]
+fn silu_one(x: f32) -> f32 {
+    x * sigmoid(x)
+}
+
+#[inline]
+fn silu_grad(x: f32) -> f32 {
+    let s = sigmoid(x);
+    s * (1.0 + x * (1.0 - s))
+}
+
+fn map(op: &str, x: &[f32], y: &mut [f32], f: impl Fn(f32) -> f32 + Sync) {
+    assert_eq!(
+        x.len(),
+        y.len(),
+        "{op}: input of {} values, output of {}",
+        x.len(),
+        y.len()
+    );
+    for_each_chunk(y, |off, ys| {
+        let n = ys.len();
+        for (o, &v) in ys.iter_mut().zip(&x[off..off + n]) {
+            *o = f(v);
+        }
+    });
+}
+
+fn map_grad(op: &str, x: &[f32], dy: &[f32], dx: &mut [f32], f: impl Fn(f32) -> f32 + Sync) {
+    assert!(
+        x.len() == dy.len() && x.len() == dx.len(),
+        "{op}: x of {} values, dy of {}, dx of {}",
+        x.len(),
+        dy.len(),
+        dx.len()
+    );
+    for_each_chunk(dx, |off, gs| {
+        let n = gs.len();
+        for ((o, &v), &d) in gs.iter_mut().zip(&x[off..off + n]).zip(&dy[off..off + n]) {
+            *o = d * f(v);
+        }
+    });
+}
+
+/// `y = x·Φ(x)` elementwise (GELU, erf form).
+pub fn gelu_erf_slice(x: &[f32], y: &mut [f32]) {
+    map("gelu_erf", x, y, gelu_erf_one);
+}
+
+/// `dx = dy · (Φ(x) + x·φ(x))` elementwise.
+pub fn gelu_erf_backward_slice(x: &[f32], dy: &[f32], dx: &mut [f32]) {
+    map_grad("gelu_erf_backward", x, dy, dx, gelu_erf_grad);
+}
+
+/// `y = x/2 · (1 + tanh(√(2/π)(x + 0.044715x³)))` elementwise.
+pub fn gelu_tanh_slice(x: &[f32], y: &mut [f32]) {
+    map("gelu_tanh", x, y, gelu_tanh_one);
+}
+
+/// Derivative of [`gelu_tanh_slice`] times `dy`, elementwise.
+pub fn gelu_tanh_backward_slice(x: &[f32], dy: &[f32], dx: &mut [f32]) {
+    map_grad("gelu_tanh_backward", x, dy, dx, gelu_tanh_grad);
+}
+
+/// `y = x·σ(x)` elementwise (SiLU).
+pub fn silu_slice(x: &[f32], y: &mut [f32]) {
+    map("silu", x, y, silu_one);
+}
+
+/// `dx = dy · σ(x)(1 + x(1 - σ(x)))` elementwise.
+pub fn silu_backward_slice(x: &[f32], dy: &[f32], dx: &mut [f32]) {
+    map_grad("silu_backward", x, dy, dx, silu_grad);
+}
+
+/// Reference `erf` in `f64`: the Maclaurin series for `|x| < 3` (terms until
+/// they stop mattering), the continued fraction of `erfc` beyond.
+pub fn erf_naive(x: f64) -> f64 {
+    let ax = x.abs();
+    let v = if ax < 3.0 {
+        let mut term = ax; // x^(2n+1)/n!
+        let mut sum = 0.0;
+        let mut n = 0.0;
+        loop {
+            let add = term / (2.0 * n + 1.0);
+            sum += add;
+            if add.abs() <= 1e-18 * sum.abs() {
+                break;
+            }
+            n += 1.0;
+            term *= -ax * ax / n;
+        }
+        sum * 2.0 / std::f64::consts::PI.sqrt()
+    } else {
+        let mut f = ax;
+        for n in (1..=80).rev() {
+            f = ax + (n as f64 / 2.0) / f;
+        }
+        1.0 - (-ax * ax).exp() / (std::f64::consts::PI.sqrt() * f)
+    };
+    v.copysign(x)
+}
+
+/// Reference GELU (erf form) in `f64`.
+pub fn gelu_erf_naive(x: f64) -> f64 {
+    0.5 * x * (1.0 + erf_naive(x / 2f64.sqrt()))
+}
+
+/// Reference GELU (tanh form) in `f64`.
+pub fn gelu_tanh_naive(x: f64) -> f64 {
+    let k = (2.0 / std::f64::consts::PI).sqrt();
+    0.5 * x * (1.0 + (k * (x + 0.044715 * x * x * x)).tanh())
+}
+
+/// Reference SiLU in `f64`.
+pub fn silu_naive(x: f64) -> f64 {
+    x / (1.0 + (-x).exp())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::check::{assert_close, finite_diff};
+    use super::*;
+    use crate::tensor::SeededRng;
+
+    #[test]
+    fn erf_matches_reference_over_the_line() {
+        // Known values first, so the reference itself is anchored.
+        assert!((erf_naive(1.0) - 0.842_700_792_949_714_9).abs() < 1e-14);
+        assert!((erf_naive(3.5) - 0.999_999_256_901_627_7).abs() < 1e-14);
+        let mut worst_abs = 0.0f64;
+        let mut worst_rel_small = 0.0f64;
+        for i in -60_000..=60_000 {
+            let x = i as f32 * 1e-4;
+            let got = erf(x) as f64;
+            let want = erf_naive(x as f64);
+            worst_abs = worst_abs.max((got - want).abs());
+            if x.abs() < 0.5 && x != 0.0 {
+                worst_rel_small = worst_rel_small.max(((got - want) / want).abs());
+            }
+        }
+        assert!(worst_abs < 2e-7, "worst absolute error {worst_abs}");
+        assert!(
+            worst_rel_small < 5e-7,
+            "worst relative error near 0 {worst_rel_small}"
+        );
+        for x in [1e-30f32, 1e-8, 9.5, 40.0] {
+            let want = erf_naive(x as f64);
+            assert!(((erf(x) as f64 - want) / want).abs() < 2e-7, "x={x}");
+            assert_eq!(erf(-x), -erf(x));
+        }
+    }
+
+    type Case = (
+        &'static str,
+        fn(&[f32], &mut [f32]),
+        fn(&[f32], &[f32], &mut [f32]),
+        fn(f64) -> f64,
+    );
+
+    const CASES: [Case; 3] = [
+        (
+            "gelu_erf",
+            gelu_erf_slice,
+            gelu_erf_backward_slice,
+            gelu_erf_naive,
+        ),
+        (
+            "gelu_tanh",
+            gelu_tanh_slice,
+            gelu_tanh_backward_slice,
+            gelu_tanh_naive,
+        ),
+        ("silu", silu_slice, silu_backward_slice, silu_naive),
+    ];
+
+    #[test]
+    fn forward_matches_naive_and_backward_matches_finite_differences() {
+        let mut rng = SeededRng::new(31);
+        for n in [1usize, 7, 33, 129] {
+            let x: Vec<f32> = rng.normal_vec(n).iter().map(|v| v * 3.0).collect();
+            let dy = rng.normal_vec(n);
+            for (name, fwd, bwd, naive) in CASES {
+                let mut y = vec![0.0; n];
+                fwd(&x, &mut y);
+                let want: Vec<f64> = x.iter().map(|&v| naive(v as f64)).collect();
+                assert_close(&y, &want, 1e-6, 1e-6, name);
+                let mut dx = vec![0.0; n];
+                bwd(&x, &dy, &mut dx);
+                let fd = finite_diff(&x, &dy, |xs| xs.iter().map(|&v| naive(v)).collect());
+                assert_close(&dx, &fd, 1e-5, 1e-5, &format!("{name} backward"));
+            }
+        }
+    }
+
+    #[test]
+    fn large_inputs_saturate_without_nan_and_match_across_threads() {
+        let x: Vec<f32> = (0..100_000).map(|i| (i as f32 - 50_000.0) * 0.01).collect();
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            let mut y = vec![0.0; x.len()];
+            let mut dx = vec![0.0; x.len()];
+            pool.install(|| {
+                silu_slice(&x, &mut y);
+                gelu_erf_backward_slice(&x, &vec![1.0; x.len()], &mut dx);
+            });
+            (y, dx)
+        };
+        let (y1, d1) = run(1);
+        let (y2, d2) = run(2);
+        assert_eq!(y1, y2);
+        assert_eq!(d1, d2);
+        assert!(y1.iter().chain(&d1).all(|v| v.is_finite()));
+        assert_eq!(y1[0], -0.0);
+        assert!((d1[0]).abs() < 1e-30 && (d1[99_999] - 1.0).abs() < 1e-6);
+    }
+}
