@@ -1,0 +1,191 @@
+//! Matrix products: `matmul_t` with either operand transposed, batched over leading axes,
+//! or with a shared rank-2 right operand (a Linear layer's weight).
+//!
+//! Layouts (row-major, as in [`crate::tensor::gemm`]): `A` is `[.., M, K]`, or `[.., K, M]`
+//! when `ta == T`; `B` is `[.., K, N]`, or `[.., N, K]` when `tb == T`, or rank 2 and
+//! shared by every batch entry; `C` is `[.., M, N]`.
+//!
+//! Backward, with `op(X)` the logical operand: `dop(A) = dC · op(B)ᵀ` and
+//! `dop(B) = op(A)ᵀ · dC`. Each is issued as one GEMM whose transposes are chosen so that
+//! the result lands directly in the operand's stored layout; no transposed copy is made.
+//! For a shared weight the batch is folded into the GEMM's inner dimension, so the weight
+//! gradient is one large GEMM rather than a sum of small ones.
+
+use crate::autograd::tape::Var;
+use crate::tensor::gemm::{gemm, Transpose};
+use crate::tensor::{numel, Tensor};
+
+fn flip(t: Transpose) -> Transpose {
+    match t {
+        Transpose::N => Transpose::T,
+        Transpose::T => Transpose::N,
+    }
+}
+
+/// The logical `(M, K)` of a stored `[.., r, c]` left operand, or `(K, N)` of a right one.
+fn logical(shape: &[usize], t: Transpose) -> (usize, usize) {
+    let (r, c) = (shape[shape.len() - 2], shape[shape.len() - 1]);
+    match t {
+        Transpose::N => (r, c),
+        Transpose::T => (c, r),
+    }
+}
+
+/// `dA` in `A`'s stored layout. `a_shape` is A's stored shape; `b` is B's value.
+fn grad_a(g: &Tensor, a_shape: &[usize], b: &Tensor, ta: Transpose, tb: Transpose) -> Tensor {
+    let (m, k) = logical(a_shape, ta);
+    let n = logical(b.shape(), tb).1;
+    let batch = numel(&a_shape[..a_shape.len() - 2]);
+    let shared = b.rank() == 2;
+    let mut da = vec![0.0f32; batch * m * k];
+    match ta {
+        // dA[M,K] = dC[M,N] · op(B)ᵀ.
+        Transpose::N if shared => gemm(
+            batch * m,
+            n,
+            k,
+            g.data(),
+            Transpose::N,
+            b.data(),
+            flip(tb),
+            &mut da,
+            false,
+        ),
+        // dAᵀ stored [K,M] = op(B)[K,N] · dCᵀ.
+        _ => {
+            let b_step = if shared { 0 } else { k * n };
+            for i in 0..batch {
+                let gi = &g.data()[i * m * n..(i + 1) * m * n];
+                let bi = &b.data()[i * b_step..i * b_step + k * n];
+                let di = &mut da[i * m * k..(i + 1) * m * k];
+                match ta {
+                    Transpose::N => gemm(m, n, k, gi, Transpose::N, bi, flip(tb), di, false),
+                    Transpose::T => gemm(k, n, m, bi, tb, gi, Transpose::T, di, false),
+                }
+            }
+        }
+    }
+    Tensor::from_vec(da, a_shape)
+}
+
+/// `dB` in `B`'s stored layout. `a` is A's value; `b_shape` is B's stored shape.
+fn grad_b(g: &Tensor, a: &Tensor, b_shape: &[usize], ta: Transpose, tb: Transpose) -> Tensor {
+    let (m, k) = logical(a.shape(), ta);
+    let n = logical(b_shape, tb).1;
+    let batch = numel(&a.shape()[..a.rank() - 2]);
+    let shared = b_shape.len() == 2;
+    let mut db = vec![0.0f32; numel(b_shape)];
+    if shared && ta == Transpose::N {
+        // Fold the batch into the sum: A is [batch·M, K], dC is [batch·M, N].
+        let bm = batch * m;
+        match tb {
+            Transpose::N => gemm(
+                k,
+                bm,
+                n,
+                a.data(),
+                Transpose::T,
+                g.data(),
+                Transpose::N,
+                &mut db,
+                false,
+            ),
+            Transpose::T => gemm(
+                n,
+                bm,
+                k,
+                g.data(),
+                Transpose::T,
+                a.data(),
+                Transpose::N,
+                &mut db,
+                false,
+            ),
+        }
+    } else {
+        let b_step = if shared { 0 } else { k * n };
+        for i in 0..batch {
+            let gi = &g.data()[i * m * n..(i + 1) * m * n];
+            let ai = &a.data()[i * m * k..(i + 1) * m * k];
+            let di = &mut db[i * b_step..i * b_step + k * n];
+            // With a shared B every batch entry adds into the same buffer.
+            let acc = shared && i > 0;
+            match tb {
+                // dB[K,N] = op(A)ᵀ · dC.
+                Transpose::N => gemm(k, m, n, ai, flip(ta), gi, Transpose::N, di, acc),
+                // dBᵀ stored [N,K] = dCᵀ · op(A).
+                Transpose::T => gemm(n, m, k, gi, Transpose::T, ai, ta, di, acc),
+            }
+        }
+    }
+    Tensor::from_vec(db, b_shape)
+}
+
+impl Var {
+    /// `op(self) · op(other)` over the last two axes (see the module docs for layouts).
+    /// Panics naming both shapes when they do not multiply.
+    pub fn matmul_t(&self, other: &Var, ta: Transpose, tb: Transpose) -> Var {
+        let (a, b) = (self.value(), other.value());
+        let y = a.matmul_t(&b, ta, tb);
+        let (na, nb) = (self.requires_grad(), other.requires_grad());
+        Var::from_op(y, &[self, other], move |g| {
+            let ga = na.then(|| grad_a(&g, a.shape(), &b, ta, tb));
+            let gb = nb.then(|| grad_b(&g, &a, b.shape(), ta, tb));
+            vec![ga, gb]
+        })
+    }
+
+    /// `self · other`, neither transposed.
+    pub fn matmul(&self, other: &Var) -> Var {
+        self.matmul_t(other, Transpose::N, Transpose::N)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::autograd::gradcheck::assert_gradients;
+    use crate::tensor::{Tensor, Transpose};
+
+    const ALL: [(Transpose, Transpose); 4] = [
+        (Transpose::N, Transpose::N),
+        (Transpose::N, Transpose::T),
+        (Transpose::T, Transpose::N),
+        (Transpose::T, Transpose::T),
+    ];
+
+    fn stored(batch: &[usize], r: usize, c: usize, t: Transpose) -> Vec<usize> {
+        let mut s = batch.to_vec();
+        match t {
+            Transpose::N => s.extend([r, c]),
+            Transpose::T => s.extend([c, r]),
+        }
+        s
+    }
+
+    #[test]
+    fn matmul_every_transpose_batched_and_shared_weight() {
+        let (m, k, n) = (3, 4, 5);
+        for (i, (ta, tb)) in ALL.into_iter().enumerate() {
+            for (j, (ba, bb)) in [
+                (&[][..], &[][..]),
+                (&[2][..], &[2][..]),
+                (&[2, 3][..], &[][..]),
+            ]
+            .into_iter()
+            .enumerate()
+            {
+                let a = Tensor::randn(&stored(ba, m, k, ta), (i * 10 + j) as u64);
+                let b = Tensor::randn(&stored(bb, k, n, tb), (i * 10 + j + 100) as u64);
+                let name = format!("matmul {ta:?}{tb:?} batch {ba:?} x {bb:?}");
+                assert_gradients(&name, |v| v[0].matmul_t(&v[1], ta, tb), &[&a, &b]);
+            }
+        }
+    }
+
+    #[test]
+    #[should_panic(expected = "do not multiply")]
+    fn mismatch_names_both_shapes() {
+        let a = crate::autograd::Var::constant(Tensor::zeros(&[2, 3]));
+        let _ = a.matmul(&a);
+    }
+}
