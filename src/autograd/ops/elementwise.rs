@@ -14,7 +14,11 @@ use crate::tensor::ops::zip_broadcast;
 use crate::tensor::Tensor;
 
 /// `y = f(x)` elementwise with `dy/dx = df(x, y)`; saves `x` and `y` (shared, not copied).
-fn unary(x: &Var, f: impl Fn(f32) -> f32, df: impl Fn(f32, f32) -> f32 + 'static) -> Var {
+pub(crate) fn unary(
+    x: &Var,
+    f: impl Fn(f32) -> f32,
+    df: impl Fn(f32, f32) -> f32 + 'static,
+) -> Var {
     let xv = x.value();
     let y = Arc::new(xv.map(f));
     if !needs_grad(&[x]) {

@@ -5,16 +5,16 @@
 //! handles to input or output values, never copies) and records a node. Backward closures
 //! take the output gradient by value, so most of them update it in place and hand it on.
 
-// pub mod activation;
+pub mod activation;
 // pub mod attention;
-// pub mod dropout;
+pub mod dropout;
 pub mod elementwise;
-// pub mod layernorm;
-// pub mod loss;
+pub mod layernorm;
+pub mod loss;
 pub mod matmul;
 pub mod reduce;
 pub mod shape;
-// pub mod softmax;
+pub mod softmax;
 
 use crate::tensor::ops::{broadcast_shape, sum_to_shape};
 use crate::tensor::Tensor;
