@@ -16,31 +16,40 @@ use crate::tensor::{CounterRng, Tensor};
 /// Elements per parallel task (a multiple of 4, so tasks never split one hash).
 const CHUNK: usize = 1 << 14;
 
-/// The keep mask (1 = kept) of `n` elements for probability `p` and `seed`.
-pub fn dropout_mask(n: usize, p: f32, seed: u64) -> Vec<u8> {
+/// Writes the keep flags (1 = kept) of elements `start..start + out.len()` of the stream
+/// `seed` for probability `p` into `out`. Element `e` uses 16 bits of hash `e / 4`.
+pub fn fill_keep_mask(out: &mut [u8], start: usize, p: f32, seed: u64) {
     assert!((0.0..1.0).contains(&p), "dropout: p = {p} is not in [0, 1)");
     let rng = CounterRng::new(seed);
     let threshold = (p as f64 * 65536.0).round() as u32;
-    let mut mask = vec![0u8; n];
-    let fill = |start: usize, out: &mut [u8]| {
-        for (j, quad) in out.chunks_mut(4).enumerate() {
-            let bits = rng.bits(((start / 4) + j) as u64);
-            for (l, m) in quad.iter_mut().enumerate() {
-                *m = (((bits >> (16 * l)) & 0xFFFF) as u32 >= threshold) as u8;
-            }
+    let mut e = start;
+    let mut i = 0;
+    while i < out.len() {
+        let bits = rng.bits((e / 4) as u64);
+        let lanes = (4 - e % 4).min(out.len() - i);
+        for l in 0..lanes {
+            let draw = ((bits >> (16 * ((e + l) % 4))) & 0xFFFF) as u32;
+            out[i + l] = (draw >= threshold) as u8;
         }
-    };
+        e += lanes;
+        i += lanes;
+    }
+}
+
+/// The keep mask (1 = kept) of `n` elements for probability `p` and `seed`.
+pub fn dropout_mask(n: usize, p: f32, seed: u64) -> Vec<u8> {
+    let mut mask = vec![0u8; n];
     if n < CHUNK {
-        fill(0, &mut mask);
+        fill_keep_mask(&mut mask, 0, p, seed);
     } else {
         mask.par_chunks_mut(CHUNK)
             .enumerate()
-            .for_each(|(t, out)| fill(t * CHUNK, out));
+            .for_each(|(t, out)| fill_keep_mask(out, t * CHUNK, p, seed));
     }
     mask
 }
 
-fn apply(x: &mut [f32], mask: &[u8], scale: f32) {
+pub(crate) fn apply(x: &mut [f32], mask: &[u8], scale: f32) {
     for (v, &m) in x.iter_mut().zip(mask) {
         *v *= if m != 0 { scale } else { 0.0 };
     }
@@ -82,6 +91,10 @@ mod tests {
         assert_ne!(m, dropout_mask(n, 0.1, 4), "another seed, another mask");
         // A prefix of a longer call is the same mask (position, not length, decides).
         assert_eq!(dropout_mask(1000, 0.1, 3)[..], m[..1000]);
+        // Any window of the stream, at any alignment, matches the whole.
+        let mut w = vec![0u8; 37];
+        super::fill_keep_mask(&mut w, 50_001, 0.1, 3);
+        assert_eq!(w[..], m[50_001..50_038]);
         let v = Var::constant(Tensor::ones(&[8]));
         let y = v.dropout(0.5, 1);
         assert!(y.value().data().iter().all(|&e| e == 0.0 || e == 2.0));

@@ -6,7 +6,7 @@
 //! take the output gradient by value, so most of them update it in place and hand it on.
 
 pub mod activation;
-// pub mod attention;
+pub mod attention;
 pub mod dropout;
 pub mod elementwise;
 pub mod layernorm;
