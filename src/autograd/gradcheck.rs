@@ -13,6 +13,9 @@
 //! That leaves numerical estimates good to about 1e-4 relative, so the default tolerance
 //! (2e-3 relative to each element plus 1e-3 of the largest gradient) catches a backward
 //! that is off by 1% (see the planted-bug tests), while round-off cannot fail a correct op.
+//! An absolute floor derived from the output's magnitude (the expected round-off of the
+//! difference quotient) keeps gradients that are exactly zero in theory (a key bias under
+//! softmax) from failing on noise.
 //! Inputs must stay further than `h` from kinks (`abs`, `relu`, `clamp`): see [`away_from`].
 
 use crate::autograd::tape::{no_grad, Var};
@@ -69,6 +72,17 @@ pub fn check_gradients(
     let params: Vec<Var> = inputs.iter().map(|&t| Var::param(t.clone())).collect();
     let out = f(&params);
     let r = Tensor::randn(out.shape(), 0x6EAD_C0DE ^ out.numel() as u64);
+    // Round-off floor: each f32 output carries about one ulp of noise, so a difference
+    // quotient of L with step h carries about Σ|rᵢ·fᵢ|·ε/h; the extrapolation roughly
+    // triples it. Errors below ten times that are noise, not a wrong backward.
+    let magnitude: f64 = out
+        .value()
+        .data()
+        .iter()
+        .zip(r.data())
+        .map(|(&o, &w)| (o as f64 * w as f64).abs())
+        .sum();
+    let floor = 10.0 * f32::EPSILON as f64 * magnitude / tol.eps as f64;
     let grads = out.backward_with(r.clone());
     let eval = |j: usize, e: usize, x: f32| -> f64 {
         let vars: Vec<Var> = inputs
@@ -113,7 +127,7 @@ pub fn check_gradients(
         let scale = numeric.iter().fold(0.0f64, |m, v| m.max(v.abs()));
         for (e, &n) in numeric.iter().enumerate() {
             let a = analytic.data()[e] as f64;
-            let allowed = tol.rtol * n.abs() + tol.atol * scale + 1e-6;
+            let allowed = tol.rtol * n.abs() + tol.atol * scale + floor;
             let ratio = (a - n).abs() / allowed;
             if !ratio.is_finite() || !a.is_finite() || !n.is_finite() {
                 return Err(format!(
