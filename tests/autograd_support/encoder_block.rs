@@ -15,7 +15,7 @@
 #![allow(dead_code)]
 
 use hint::autograd::{attention_packed, AttentionMasks, Var};
-use hint::tensor::{Tensor, Transpose};
+use hint::tensor::Tensor;
 
 /// Parameters of one block, PyTorch-style shapes (`weight` is `[out, in]`).
 pub struct EncoderBlock {
@@ -53,7 +53,7 @@ fn small(n: usize, seed: u64, around: f32) -> Var {
 }
 
 fn linear(x: &Var, w: &Var, b: &Var) -> Var {
-    x.matmul_t(w, Transpose::N, Transpose::T).add(b)
+    x.linear(w, Some(b))
 }
 
 impl EncoderBlock {

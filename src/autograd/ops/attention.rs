@@ -23,10 +23,10 @@
 //! the stream `seed`, exactly what [`Var::dropout`] would draw on a `[B, heads, Tq, Tk]`
 //! tensor, so the fused op can be checked against the composition of primitive ops.
 //!
-//! Parallelism: the `B·heads` heads are independent tasks on the rayon pool; each one runs
-//! its small GEMMs on one thread, so the bits do not depend on the thread count.
-
-use std::borrow::Cow;
+//! Parallelism: each batch entry is one task on the rayon pool (its block of q, k, v, the
+//! output and the gradients is contiguous in both layouts); the task runs its heads' small
+//! GEMMs on one thread, reading each head in place through strides, so nothing is gathered
+//! or permuted and the bits do not depend on the thread count.
 
 use rayon::prelude::*;
 
@@ -55,92 +55,87 @@ struct Dims {
     packed: bool,
 }
 
-/// One head's `[T, dh]` rows of a `[B, heads, T, dh]` (borrowed) or `[B, T, heads·dh]`
-/// (gathered) buffer.
-fn head<'a>(x: &'a [f32], d: &Dims, i: usize, t: usize) -> Cow<'a, [f32]> {
-    let dh = d.dh;
-    if !d.packed {
-        return Cow::Borrowed(&x[i * t * dh..(i + 1) * t * dh]);
-    }
-    let (bi, hi) = (i / d.h, i % d.h);
-    let width = d.h * dh;
-    let mut out = Vec::with_capacity(t * dh);
-    for r in 0..t {
-        let base = (bi * t + r) * width + hi * dh;
-        out.extend_from_slice(&x[base..base + dh]);
-    }
-    Cow::Owned(out)
-}
-
-/// `[B, heads, T, dh]` → the caller's layout.
-fn to_layout(x: Vec<f32>, d: &Dims, t: usize) -> Tensor {
-    let heads = Tensor::from_vec(x, &[d.b, d.h, t, d.dh]);
-    if d.packed {
-        heads
-            .permute(&[0, 2, 1, 3])
-            .into_reshape(&[d.b, t, d.h * d.dh])
-    } else {
-        heads
+impl Dims {
+    /// Within one batch entry's contiguous block (`[heads, T, dh]` or `[T, heads·dh]`), the
+    /// offset of head `hi`'s first row and the stride between its rows.
+    fn head(&self, hi: usize, t: usize) -> (usize, usize) {
+        if self.packed {
+            (hi * self.dh, self.h * self.dh)
+        } else {
+            (hi * t * self.dh, self.dh)
+        }
     }
 }
 
-/// `C = alpha·op(A)·op(B)` on the calling thread, for one head's small matrices.
-/// Heads are already spread over the pool, so splitting each GEMM again would only add
-/// hand-offs; this calls matrixmultiply directly (with its own threading off, as
-/// everywhere in the crate), which gives the same bits whatever the thread count.
+/// A row-major matrix view for [`gemm_one_thread`]: data from `off`, rows `rs` apart,
+/// read as stored (`N`) or transposed (`T`).
+#[derive(Clone, Copy)]
+struct View<'a> {
+    data: &'a [f32],
+    off: usize,
+    rs: usize,
+    t: Transpose,
+}
+
+fn view(data: &[f32], (off, rs): (usize, usize), t: Transpose) -> View<'_> {
+    View { data, off, rs, t }
+}
+
+/// `C = alpha·op(A)·op(B) + beta·C` on the calling thread, for one head's small matrices
+/// read in place (strided) from the batch block. The heads are already spread over the
+/// pool, so splitting each GEMM again would only add hand-offs; this calls matrixmultiply
+/// directly (its own threading is never enabled in this crate), which gives the same bits
+/// whatever the thread count.
 #[allow(clippy::too_many_arguments)]
 fn gemm_one_thread(
     m: usize,
     k: usize,
     n: usize,
     alpha: f32,
-    a: &[f32],
-    ta: Transpose,
-    b: &[f32],
-    tb: Transpose,
+    a: View,
+    b: View,
+    beta: f32,
     c: &mut [f32],
+    (c_off, c_rs): (usize, usize),
 ) {
-    assert!(a.len() >= m * k && b.len() >= k * n && c.len() >= m * n);
-    let (rsa, csa) = match ta {
-        Transpose::N => (k as isize, 1),
-        Transpose::T => (1, m as isize),
+    // Logical [rows, cols] operand at (off, row stride): strides of element (i, j).
+    let strides = |v: &View| -> (isize, isize) {
+        match v.t {
+            Transpose::N => (v.rs as isize, 1),
+            Transpose::T => (1, v.rs as isize),
+        }
     };
-    let (rsb, csb) = match tb {
-        Transpose::N => (n as isize, 1),
-        Transpose::T => (1, k as isize),
+    let last = |v: &View, rows: usize, cols: usize| -> usize {
+        let (sr, sc) = strides(v);
+        v.off + (rows.max(1) - 1) * sr as usize + (cols.max(1) - 1) * sc as usize
     };
-    // SAFETY: the strides address exactly the lengths asserted above.
+    assert!(
+        last(&a, m, k) < a.data.len()
+            && last(&b, k, n) < b.data.len()
+            && c_off + (m.max(1) - 1) * c_rs + n.max(1) - 1 < c.len(),
+        "attention: head GEMM {m}x{k}x{n} out of bounds"
+    );
+    let (rsa, csa) = strides(&a);
+    let (rsb, csb) = strides(&b);
+    // SAFETY: the last element each operand's strides address was bounds-checked above.
     unsafe {
         matrixmultiply::sgemm(
             m,
             k,
             n,
             alpha,
-            a.as_ptr(),
+            a.data.as_ptr().add(a.off),
             rsa,
             csa,
-            b.as_ptr(),
+            b.data.as_ptr().add(b.off),
             rsb,
             csb,
-            0.0,
-            c.as_mut_ptr(),
-            n as isize,
+            beta,
+            c.as_mut_ptr().add(c_off),
+            c_rs as isize,
             1,
         );
     }
-}
-
-/// `P̃ = P ⊙ keep/(1-p)` for head `i` (or `P` itself without dropout).
-fn dropped<'a>(probs: &'a [f32], d: &Dims, i: usize, p: f32, seed: u64) -> Cow<'a, [f32]> {
-    if p == 0.0 {
-        return Cow::Borrowed(probs);
-    }
-    let n = d.tq * d.tk;
-    let mut keep = vec![0u8; n];
-    fill_keep_mask(&mut keep, i * n, p, seed);
-    let mut out = probs.to_vec();
-    super::dropout::apply(&mut out, &keep, 1.0 / (1.0 - p));
-    Cow::Owned(out)
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -172,101 +167,162 @@ fn fused(q: &Var, k: &Var, v: &Var, d: Dims, masks: AttentionMasks, p: f32, seed
     }
     let additive = masks.additive.map(|a| a.data().to_vec());
     let scale = 1.0 / (dh as f32).sqrt();
-    let mut out = vec![0.0f32; b * h * tq * dh];
-    let mut probs = vec![0.0f32; b * h * tq * tk];
-    out.par_chunks_mut(tq * dh)
-        .zip(probs.par_chunks_mut(tq * tk))
+    let (qn, kn) = (tq * h * dh, tk * h * dh);
+    let pn = h * tq * tk;
+    let inv_keep = 1.0 / (1.0 - p);
+    // One task per batch entry: its block of every tensor is contiguous in both layouts.
+    let mut out = vec![0.0f32; b * qn];
+    let mut probs = vec![0.0f32; b * pn];
+    out.par_chunks_mut(qn)
+        .zip(probs.par_chunks_mut(pn))
         .enumerate()
-        .for_each(|(i, (o, pr))| {
-            let (qh, kh, vh) = (
-                head(qv.data(), &d, i, tq),
-                head(kv.data(), &d, i, tk),
-                head(vv.data(), &d, i, tk),
+        .for_each(|(bi, (o, pr))| {
+            let (qb, kb, vb) = (
+                &qv.data()[bi * qn..(bi + 1) * qn],
+                &kv.data()[bi * kn..(bi + 1) * kn],
+                &vv.data()[bi * kn..(bi + 1) * kn],
             );
             let mut s = vec![0.0f32; tq * tk];
-            gemm_one_thread(
-                tq,
-                dh,
-                tk,
-                scale,
-                &qh,
-                Transpose::N,
-                &kh,
-                Transpose::T,
-                &mut s,
-            );
-            if let Some(pad) = &pad {
-                let row = &pad[(i / h) * tk..(i / h + 1) * tk];
-                for srow in s.chunks_mut(tk) {
-                    for (x, &hide) in srow.iter_mut().zip(row) {
-                        if hide {
-                            *x = f32::NEG_INFINITY;
-                        }
-                    }
-                }
-            }
-            kernels::softmax_rows(&s, additive.as_deref(), pr, tk);
-            let pd = dropped(pr, &d, i, p, seed);
-            gemm_one_thread(tq, tk, dh, 1.0, &pd, Transpose::N, &vh, Transpose::N, o);
-        });
-    let y = to_layout(out, &d, tq);
-    if !needs_grad(&[q, k, v]) {
-        return Var::untracked(y);
-    }
-    let wants = [q.requires_grad(), k.requires_grad(), v.requires_grad()];
-    Var::from_op(y, &[q, k, v], move |g| {
-        let g = if d.packed {
-            g.into_reshape(&[b, tq, h, dh]).permute(&[0, 2, 1, 3])
-        } else {
-            g
-        };
-        let mut dq = vec![0.0f32; b * h * tq * dh];
-        let mut dk = vec![0.0f32; b * h * tk * dh];
-        let mut dv = vec![0.0f32; b * h * tk * dh];
-        let heads = Dims { packed: false, ..d };
-        dq.par_chunks_mut(tq * dh)
-            .zip(dk.par_chunks_mut(tk * dh))
-            .zip(dv.par_chunks_mut(tk * dh))
-            .enumerate()
-            .for_each(|(i, ((dqi, dki), dvi))| {
-                let (qh, kh, vh) = (
-                    head(qv.data(), &d, i, tq),
-                    head(kv.data(), &d, i, tk),
-                    head(vv.data(), &d, i, tk),
-                );
-                let go = head(g.data(), &heads, i, tq);
-                let pr = &probs[i * tq * tk..(i + 1) * tq * tk];
-                let pd = dropped(pr, &d, i, p, seed);
-                // dV = P̃ᵀ dO.
-                gemm_one_thread(tk, tq, dh, 1.0, &pd, Transpose::T, &go, Transpose::N, dvi);
-                // dP̃ = dO Vᵀ, then back through the dropout mask.
-                let mut dp = vec![0.0f32; tq * tk];
+            let mut keep = vec![0u8; if p > 0.0 { tq * tk } else { 0 }];
+            for hi in 0..h {
+                let (qh, kh) = (d.head(hi, tq), d.head(hi, tk));
                 gemm_one_thread(
                     tq,
                     dh,
                     tk,
-                    1.0,
-                    &go,
-                    Transpose::N,
-                    &vh,
-                    Transpose::T,
-                    &mut dp,
+                    scale,
+                    view(qb, qh, Transpose::N),
+                    view(kb, kh, Transpose::T),
+                    0.0,
+                    &mut s,
+                    (0, tk),
                 );
-                if p > 0.0 {
-                    let mut keep = vec![0u8; tq * tk];
-                    fill_keep_mask(&mut keep, i * tq * tk, p, seed);
-                    super::dropout::apply(&mut dp, &keep, 1.0 / (1.0 - p));
+                if let Some(pad) = &pad {
+                    let row = &pad[bi * tk..(bi + 1) * tk];
+                    for srow in s.chunks_mut(tk) {
+                        for (x, &hide) in srow.iter_mut().zip(row) {
+                            if hide {
+                                *x = f32::NEG_INFINITY;
+                            }
+                        }
+                    }
                 }
+                let ph = &mut pr[hi * tq * tk..(hi + 1) * tq * tk];
+                kernels::softmax_rows(&s, additive.as_deref(), ph, tk);
+                let weights: &[f32] = if p > 0.0 {
+                    fill_keep_mask(&mut keep, (bi * h + hi) * tq * tk, p, seed);
+                    s.copy_from_slice(ph);
+                    super::dropout::apply(&mut s, &keep, inv_keep);
+                    &s
+                } else {
+                    ph
+                };
+                gemm_one_thread(
+                    tq,
+                    tk,
+                    dh,
+                    1.0,
+                    view(weights, (0, tk), Transpose::N),
+                    view(vb, kh, Transpose::N),
+                    0.0,
+                    o,
+                    qh,
+                );
+            }
+        });
+    let y = Tensor::from_vec(out, q.shape());
+    if !needs_grad(&[q, k, v]) {
+        return Var::untracked(y);
+    }
+    let wants = [q.requires_grad(), k.requires_grad(), v.requires_grad()];
+    let (q_shape, k_shape) = (q.shape().to_vec(), k.shape().to_vec());
+    Var::from_op(y, &[q, k, v], move |g| {
+        let mut dq = vec![0.0f32; b * qn];
+        let mut dk = vec![0.0f32; b * kn];
+        let mut dv = vec![0.0f32; b * kn];
+        dq.par_chunks_mut(qn)
+            .zip(dk.par_chunks_mut(kn))
+            .zip(dv.par_chunks_mut(kn))
+            .enumerate()
+            .for_each(|(bi, ((dqb, dkb), dvb))| {
+                let (qb, kb, vb) = (
+                    &qv.data()[bi * qn..(bi + 1) * qn],
+                    &kv.data()[bi * kn..(bi + 1) * kn],
+                    &vv.data()[bi * kn..(bi + 1) * kn],
+                );
+                let gb = &g.data()[bi * qn..(bi + 1) * qn];
+                let mut pd = vec![0.0f32; tq * tk];
+                let mut dp = vec![0.0f32; tq * tk];
                 let mut ds = vec![0.0f32; tq * tk];
-                kernels::softmax_backward_rows(pr, &dp, &mut ds, tk);
-                // dQ = dS K/√dh, dK = dSᵀ Q/√dh.
-                gemm_one_thread(tq, tk, dh, scale, &ds, Transpose::N, &kh, Transpose::N, dqi);
-                gemm_one_thread(tk, tq, dh, scale, &ds, Transpose::T, &qh, Transpose::N, dki);
+                let mut keep = vec![0u8; if p > 0.0 { tq * tk } else { 0 }];
+                for hi in 0..h {
+                    let (qh, kh) = (d.head(hi, tq), d.head(hi, tk));
+                    let pr = &probs[(bi * h + hi) * tq * tk..(bi * h + hi + 1) * tq * tk];
+                    let weights: &[f32] = if p > 0.0 {
+                        fill_keep_mask(&mut keep, (bi * h + hi) * tq * tk, p, seed);
+                        pd.copy_from_slice(pr);
+                        super::dropout::apply(&mut pd, &keep, inv_keep);
+                        &pd
+                    } else {
+                        pr
+                    };
+                    // dV = P̃ᵀ dO.
+                    gemm_one_thread(
+                        tk,
+                        tq,
+                        dh,
+                        1.0,
+                        view(weights, (0, tk), Transpose::T),
+                        view(gb, qh, Transpose::N),
+                        0.0,
+                        dvb,
+                        kh,
+                    );
+                    // dP̃ = dO Vᵀ, then back through the dropout mask.
+                    gemm_one_thread(
+                        tq,
+                        dh,
+                        tk,
+                        1.0,
+                        view(gb, qh, Transpose::N),
+                        view(vb, kh, Transpose::T),
+                        0.0,
+                        &mut dp,
+                        (0, tk),
+                    );
+                    if p > 0.0 {
+                        super::dropout::apply(&mut dp, &keep, inv_keep);
+                    }
+                    kernels::softmax_backward_rows(pr, &dp, &mut ds, tk);
+                    // dQ = dS K/√dh, dK = dSᵀ Q/√dh.
+                    gemm_one_thread(
+                        tq,
+                        tk,
+                        dh,
+                        scale,
+                        view(&ds, (0, tk), Transpose::N),
+                        view(kb, kh, Transpose::N),
+                        0.0,
+                        dqb,
+                        qh,
+                    );
+                    gemm_one_thread(
+                        tk,
+                        tq,
+                        dh,
+                        scale,
+                        view(&ds, (0, tk), Transpose::T),
+                        view(qb, qh, Transpose::N),
+                        0.0,
+                        dkb,
+                        kh,
+                    );
+                }
             });
         vec![
-            wants[0].then(|| to_layout(dq, &d, tq)),
-            wants[1].then(|| to_layout(dk, &d, tk)),
-            wants[2].then(|| to_layout(dv, &d, tk)),
+            wants[0].then(|| Tensor::from_vec(dq, &q_shape)),
+            wants[1].then(|| Tensor::from_vec(dk, &k_shape)),
+            wants[2].then(|| Tensor::from_vec(dv, &k_shape)),
         ]
     })
 }

@@ -135,6 +135,70 @@ impl Var {
         })
     }
 
+    /// The affine map of a Linear layer, fused: `y = x·Wᵀ + b` for `x` `[.., in]`, `w`
+    /// `[out, in]` (PyTorch's layout), `b` `[out]`, giving `[.., out]`. The bias is written
+    /// into the output first and the GEMM accumulates onto it, so the bias costs no extra
+    /// pass; its gradient is the sum of the output gradient over all rows.
+    pub fn linear(&self, w: &Var, b: Option<&Var>) -> Var {
+        let (xv, wv) = (self.value(), w.value());
+        assert!(
+            wv.rank() == 2 && xv.rank() >= 1 && xv.shape()[xv.rank() - 1] == wv.shape()[1],
+            "linear: input {:?} and weight {:?} do not multiply (weight is [out, in])",
+            xv.shape(),
+            wv.shape()
+        );
+        let (out_f, in_f) = (wv.shape()[0], wv.shape()[1]);
+        let rows = numel(&xv.shape()[..xv.rank() - 1]);
+        let mut y_shape = xv.shape().to_vec();
+        *y_shape.last_mut().expect("rank checked") = out_f;
+        let mut y = Vec::with_capacity(rows * out_f);
+        let bv = b.map(|b| b.value());
+        match &bv {
+            Some(bias) => {
+                assert_eq!(
+                    bias.shape(),
+                    &[out_f],
+                    "linear: bias {:?} does not match weight {:?}",
+                    bias.shape(),
+                    wv.shape()
+                );
+                for _ in 0..rows {
+                    y.extend_from_slice(bias.data());
+                }
+            }
+            None => y.resize(rows * out_f, 0.0),
+        }
+        gemm(
+            rows,
+            in_f,
+            out_f,
+            xv.data(),
+            Transpose::N,
+            wv.data(),
+            Transpose::T,
+            &mut y,
+            bv.is_some(),
+        );
+        let y = Tensor::from_vec(y, &y_shape);
+        let mut inputs = vec![self, w];
+        inputs.extend(b);
+        if !crate::autograd::needs_grad(&inputs) {
+            return Var::untracked(y);
+        }
+        let (nx, nw) = (self.requires_grad(), w.requires_grad());
+        let nb = b.map(|b| b.requires_grad());
+        Var::from_op(y, &inputs, move |g| {
+            let (tn, tt) = (Transpose::N, Transpose::T);
+            let gx = nx.then(|| grad_a(&g, xv.shape(), &wv, tn, tt));
+            let gw = nw.then(|| grad_b(&g, &xv, wv.shape(), tn, tt));
+            let mut out = vec![gx, gw];
+            if let Some(nb) = nb {
+                out.push(nb.then(|| super::reduce_to(g, &[out_f])));
+            }
+            out
+        })
+    }
+
     /// `self · other`, neither transposed.
     pub fn matmul(&self, other: &Var) -> Var {
         self.matmul_t(other, Transpose::N, Transpose::N)
@@ -144,6 +208,7 @@ impl Var {
 #[cfg(test)]
 mod tests {
     use crate::autograd::gradcheck::assert_gradients;
+    use crate::autograd::Var;
     use crate::tensor::{Tensor, Transpose};
 
     const ALL: [(Transpose, Transpose); 4] = [
@@ -183,9 +248,25 @@ mod tests {
     }
 
     #[test]
+    fn linear_with_and_without_bias() {
+        let x = Tensor::randn(&[2, 3, 4], 1);
+        let w = Tensor::randn(&[5, 4], 2);
+        let b = Tensor::randn(&[5], 3);
+        assert_gradients("linear", |v| v[0].linear(&v[1], Some(&v[2])), &[&x, &w, &b]);
+        assert_gradients("linear no bias", |v| v[0].linear(&v[1], None), &[&x, &w]);
+        // Same values as the unfused composition.
+        let (xv, wv, bv) = (Var::constant(x), Var::constant(w), Var::constant(b));
+        let fused = xv.linear(&wv, Some(&bv));
+        let plain = xv.matmul_t(&wv, Transpose::N, Transpose::T).add(&bv);
+        for (a, c) in fused.value().data().iter().zip(plain.value().data()) {
+            assert!((a - c).abs() < 1e-5);
+        }
+    }
+
+    #[test]
     #[should_panic(expected = "do not multiply")]
     fn mismatch_names_both_shapes() {
-        let a = crate::autograd::Var::constant(Tensor::zeros(&[2, 3]));
+        let a = Var::constant(Tensor::zeros(&[2, 3]));
         let _ = a.matmul(&a);
     }
 }
