@@ -1,13 +1,22 @@
-//! Single-precision matrix multiply: `C[M,N] (+)= op(A) · op(B)`.
+//! Single-precision matrix multiply: `C[M,N] (+)= op(A) · op(B)`, and its
+//! batched form.
 //!
 //! The fast path calls `matrixmultiply::sgemm` (which picks AVX2/AVX-512 kernels
 //! at run time) on blocks of C, and spreads the blocks over the rayon pool we are
 //! already inside. We split C ourselves rather than use matrixmultiply's own
 //! threading: PERF-BASELINES measured our split faster at every shape, and it
-//! keeps the result bitwise identical whatever the number of threads, because
-//! each element of C is still summed by one kernel call in the same order.
+//! keeps the result bitwise identical whatever the number of threads. That
+//! holds because matrixmultiply sums every element of C over `k` in the same
+//! order (its fixed `KC` blocks, one micro-kernel lane per element) wherever the
+//! element sits in the block it was handed, so cutting C into bands changes
+//! which call computes an element but never how.
 //!
 //! [`gemm_naive`] is the reference kernel the fast one is tested against.
+
+use rayon::prelude::*;
+
+mod batched;
+pub use batched::gemm_batched;
 
 /// Whether an operand is stored as written (`N`) or transposed (`T`).
 ///
@@ -30,21 +39,74 @@ fn operand_strides(rows: usize, cols: usize, t: Transpose) -> (isize, isize) {
     }
 }
 
-/// Below this many multiply-adds one kernel call beats handing work to rayon.
-const PARALLEL_MIN_MACS: usize = 1 << 16;
+/// How [`gemm_with`] cuts C into bands for the rayon pool. [`Split::DEFAULT`]
+/// is what [`gemm`] uses; the fields are public so the GEMM bench can measure
+/// alternatives.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Split {
+    /// Below this many multiply-adds one kernel call beats handing work to rayon.
+    pub min_macs: usize,
+    /// Bands are rounded to this many rows (or columns), so that no band
+    /// starts with a ragged micro-panel of the kernel (8 on AVX2, 16 on AVX-512).
+    pub align: usize,
+    /// Bands per rayon thread. More than one lets work stealing even out a
+    /// thread that was descheduled, at the price of packing B once more per band.
+    pub bands_per_thread: usize,
+    /// Smallest band worth its own packing, in rows (or columns).
+    pub min_band: usize,
+    /// Cut the longer side of C (columns when `N > M`) rather than always rows
+    /// first. A row band packs all of B again and a column band all of A, so
+    /// cutting the longer side packs the smaller operand twice.
+    pub longer_side: bool,
+}
 
-/// Row blocks are rounded to this many rows so that no thread gets a ragged
-/// micro-panel (the AVX2 and AVX-512 kernels of matrixmultiply use 8 or 16 rows).
-const ROW_ALIGN: usize = 16;
+impl Split {
+    /// The split [`gemm`] uses, chosen by `cargo bench --bench gemm`.
+    pub const DEFAULT: Split = Split {
+        min_macs: 1 << 16,
+        align: 16,
+        bands_per_thread: 1,
+        min_band: 16,
+        longer_side: true,
+    };
+
+    /// Band size for cutting `len` rows (or columns) over `threads`, or `None`
+    /// when `len` is too short to give every thread a band.
+    fn band(&self, len: usize, threads: usize) -> Option<usize> {
+        if len < threads * self.min_band.max(self.align) {
+            return None;
+        }
+        let bands = threads * self.bands_per_thread.max(1);
+        let per = len.div_ceil(bands).div_ceil(self.align) * self.align;
+        Some(per.max(self.min_band))
+    }
+}
 
 /// `C[M,N] = op(A)·op(B)` (or `C += …` when `accumulate`), all row-major.
 ///
 /// Layouts: `a` holds `M·K` values (`[M,K]`, or `[K,M]` when `ta == T`), `b`
 /// holds `K·N` values (`[K,N]`, or `[N,K]` when `tb == T`), `c` holds `M·N`.
-/// Work is split over the current rayon pool by rows of C, or by columns when
-/// there are too few rows to go round.
+/// Work is split over the current rayon pool by bands of rows or of columns of
+/// C, as [`Split::DEFAULT`] says.
 #[allow(clippy::too_many_arguments)]
 pub fn gemm(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f32],
+    ta: Transpose,
+    b: &[f32],
+    tb: Transpose,
+    c: &mut [f32],
+    accumulate: bool,
+) {
+    gemm_with(&Split::DEFAULT, m, k, n, a, ta, b, tb, c, accumulate);
+}
+
+/// [`gemm`] with an explicit [`Split`].
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_with(
+    split: &Split,
     m: usize,
     k: usize,
     n: usize,
@@ -61,7 +123,7 @@ pub fn gemm(
     }
     if k == 0 {
         if !accumulate {
-            c.fill(0.0);
+            c[..m * n].fill(0.0);
         }
         return;
     }
@@ -69,78 +131,118 @@ pub fn gemm(
     let (rsb, csb) = operand_strides(k, n, tb);
     let beta = if accumulate { 1.0 } else { 0.0 };
     let threads = rayon::current_num_threads();
-    let parts = if m * n * k < PARALLEL_MIN_MACS {
-        1
-    } else {
-        threads
-    };
-    if parts <= 1 {
+    let c = &mut c[..m * n];
+    if threads <= 1 || m * n * k < split.min_macs {
         // SAFETY: the strides describe exactly the lengths checked above.
         unsafe { block(m, k, n, a, rsa, csa, b, rsb, csb, beta, c.as_mut_ptr(), n) };
         return;
     }
-    if m >= parts * ROW_ALIGN {
-        // Split C by rows: each thread owns a contiguous band of C.
-        let rows_per = m.div_ceil(parts).div_ceil(ROW_ALIGN) * ROW_ALIGN;
-        rayon::scope(|s| {
-            for (i, c_band) in c.chunks_mut(rows_per * n).enumerate() {
-                let r0 = i * rows_per;
-                let rows = c_band.len() / n;
-                let a_off = (r0 as isize * rsa) as usize;
-                s.spawn(move |_| {
-                    // SAFETY: the band starts at row r0 of A and C and holds `rows` rows.
-                    unsafe {
-                        block(
-                            rows,
-                            k,
-                            n,
-                            &a[a_off..],
-                            rsa,
-                            csa,
-                            b,
-                            rsb,
-                            csb,
-                            beta,
-                            c_band.as_mut_ptr(),
-                            n,
-                        )
-                    };
-                });
-            }
-        });
-    } else {
-        // Split C by columns: bands are strided, so hand out raw pointers to
-        // disjoint column ranges.
-        let cols_per = n.div_ceil(parts).div_ceil(ROW_ALIGN) * ROW_ALIGN;
-        let c_ptr = SendPtr(c.as_mut_ptr());
-        rayon::scope(|s| {
-            let mut c0 = 0;
-            while c0 < n {
-                let cols = cols_per.min(n - c0);
-                let b_off = (c0 as isize * csb) as usize;
-                s.spawn(move |_| {
-                    // SAFETY: columns [c0, c0+cols) of C are written by this task alone.
-                    unsafe {
-                        block(
-                            m,
-                            k,
-                            cols,
-                            a,
-                            rsa,
-                            csa,
-                            &b[b_off..],
-                            rsb,
-                            csb,
-                            beta,
-                            c_ptr.get().add(c0),
-                            n,
-                        )
-                    };
-                });
-                c0 += cols;
-            }
-        });
+    let by_rows = split.band(m, threads);
+    let by_cols = split.band(n, threads);
+    let cols_first = split.longer_side && n > m && by_cols.is_some();
+    match (by_rows, by_cols) {
+        (Some(rows_per), _) if !cols_first => {
+            // SAFETY: as documented on the function.
+            unsafe { row_bands(rows_per, m, k, n, a, rsa, csa, b, rsb, csb, beta, c) }
+        }
+        (_, Some(cols_per)) => {
+            // SAFETY: as documented on the function.
+            unsafe { col_bands(cols_per, m, k, n, a, rsa, csa, b, rsb, csb, beta, c) }
+        }
+        _ => {
+            // SAFETY: as in the single-call case above.
+            unsafe { block(m, k, n, a, rsa, csa, b, rsb, csb, beta, c.as_mut_ptr(), n) }
+        }
     }
+}
+
+/// Splits C (`[M, N]`, row-major) into bands of `rows_per` rows, one kernel
+/// call per band over the pool. Safety: the strides must describe `a` and `b`
+/// for the logical `[M, K]` and `[K, N]` operands.
+#[allow(clippy::too_many_arguments)]
+unsafe fn row_bands(
+    rows_per: usize,
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f32],
+    rsa: isize,
+    csa: isize,
+    b: &[f32],
+    rsb: isize,
+    csb: isize,
+    beta: f32,
+    c: &mut [f32],
+) {
+    debug_assert_eq!(c.len(), m * n);
+    c.par_chunks_mut(rows_per * n)
+        .enumerate()
+        .for_each(|(i, c_band)| {
+            let rows = c_band.len() / n;
+            let a_off = (i * rows_per) as isize * rsa;
+            // SAFETY: the band starts at row i·rows_per of A and C and holds `rows` rows.
+            unsafe {
+                block(
+                    rows,
+                    k,
+                    n,
+                    &a[a_off as usize..],
+                    rsa,
+                    csa,
+                    b,
+                    rsb,
+                    csb,
+                    beta,
+                    c_band.as_mut_ptr(),
+                    n,
+                )
+            };
+        });
+}
+
+/// Splits C (`[M, N]`, row-major) into bands of `cols_per` columns. The bands
+/// are strided, so each task gets a raw pointer to its disjoint column range.
+/// Safety: as for [`row_bands`].
+#[allow(clippy::too_many_arguments)]
+unsafe fn col_bands(
+    cols_per: usize,
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f32],
+    rsa: isize,
+    csa: isize,
+    b: &[f32],
+    rsb: isize,
+    csb: isize,
+    beta: f32,
+    c: &mut [f32],
+) {
+    debug_assert_eq!(c.len(), m * n);
+    let c_ptr = SendPtr(c.as_mut_ptr());
+    (0..n.div_ceil(cols_per)).into_par_iter().for_each(|j| {
+        let c0 = j * cols_per;
+        let cols = cols_per.min(n - c0);
+        let b_off = (c0 as isize * csb) as usize;
+        // SAFETY: columns [c0, c0+cols) of C are written by this task alone,
+        // and B's columns from c0 on lie inside `b`.
+        unsafe {
+            block(
+                m,
+                k,
+                cols,
+                a,
+                rsa,
+                csa,
+                &b[b_off..],
+                rsb,
+                csb,
+                beta,
+                c_ptr.get().add(c0),
+                n,
+            )
+        };
+    });
 }
 
 #[derive(Clone, Copy)]
@@ -255,14 +357,21 @@ mod tests {
         }
     }
 
+    fn pool(threads: usize) -> rayon::ThreadPool {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+    }
+
+    fn bits(v: &[f32]) -> Vec<u32> {
+        v.iter().map(|x| x.to_bits()).collect()
+    }
+
     #[test]
     fn fast_matches_naive_on_odd_shapes() {
         let sizes = [1, 7, 33, 129];
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(2)
-            .build()
-            .unwrap();
-        pool.install(|| {
+        pool(2).install(|| {
             for &m in &sizes {
                 for &k in &sizes {
                     for &n in &sizes {
@@ -278,28 +387,74 @@ mod tests {
     }
 
     #[test]
-    fn split_is_bitwise_identical_to_one_thread() {
-        let (m, k, n) = (300, 70, 90);
+    fn split_is_bitwise_identical_across_thread_counts() {
         let mut rng = SeededRng::new(5);
-        let a = rng.normal_vec(m * k);
-        let b = rng.normal_vec(k * n);
-        let run = |threads: usize, mm: usize, nn: usize| {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .unwrap();
-            let mut c = vec![0.0; mm * nn];
-            pool.install(|| gemm(mm, k, nn, &a, Transpose::N, &b, Transpose::T, &mut c, false));
-            c
+        let k = 70;
+        let a = rng.normal_vec(300 * k);
+        let b = rng.normal_vec(k * 300);
+        // Row split (many rows), column split (few rows), and too small to split.
+        for &(m, n) in &[(300, 90), (3, 300), (5, 9)] {
+            for (ta, tb) in [(Transpose::N, Transpose::T), (Transpose::T, Transpose::N)] {
+                let run = |threads: usize, split: Split| {
+                    let mut c = vec![0.0; m * n];
+                    pool(threads)
+                        .install(|| gemm_with(&split, m, k, n, &a, ta, &b, tb, &mut c, false));
+                    bits(&c)
+                };
+                let one = run(1, Split::DEFAULT);
+                assert_eq!(
+                    one,
+                    run(2, Split::DEFAULT),
+                    "{m}x{n} {ta:?}{tb:?} 2 threads"
+                );
+                assert_eq!(
+                    one,
+                    run(3, Split::DEFAULT),
+                    "{m}x{n} {ta:?}{tb:?} 3 threads"
+                );
+                // Finer bands than the default give the same bits too.
+                let fine = Split {
+                    min_macs: 0,
+                    align: 8,
+                    bands_per_thread: 4,
+                    min_band: 8,
+                    longer_side: false,
+                };
+                assert_eq!(one, run(3, fine), "{m}x{n} {ta:?}{tb:?} fine bands");
+            }
+        }
+    }
+
+    #[test]
+    fn bands_respect_alignment_and_minimum() {
+        let s = Split::DEFAULT;
+        assert_eq!(s.band(1024, 2), Some(512));
+        assert_eq!(s.band(100, 2), Some(64));
+        assert_eq!(s.band(31, 2), None);
+        let fine = Split {
+            bands_per_thread: 4,
+            align: 8,
+            min_band: 64,
+            ..s
         };
-        // Row split (many rows) and column split (few rows).
-        assert_eq!(
-            run(1, m, n).iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
-            run(2, m, n).iter().map(|v| v.to_bits()).collect::<Vec<_>>()
-        );
-        assert_eq!(
-            run(1, 3, n).iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
-            run(2, 3, n).iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+        assert_eq!(fine.band(1024, 2), Some(128));
+        assert_eq!(fine.band(200, 2), Some(64));
+    }
+
+    #[test]
+    #[should_panic(expected = "gemm: buffers too short for M=2 K=3 N=4")]
+    fn short_buffers_name_the_op() {
+        let mut c = vec![0.0; 8];
+        gemm(
+            2,
+            3,
+            4,
+            &[0.0; 6],
+            Transpose::N,
+            &[0.0; 11],
+            Transpose::N,
+            &mut c,
+            false,
         );
     }
 }

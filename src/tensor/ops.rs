@@ -2,7 +2,7 @@
 //! shape moves and matrix products. The autograd ops call these for their
 //! forward and backward passes.
 
-use super::gemm::{gemm, Transpose};
+use super::gemm::{gemm, gemm_batched, Transpose};
 use super::{numel, strides, Tensor};
 
 /// The NumPy broadcast of two shapes (trailing axes aligned; size-1 axes stretch).
@@ -392,20 +392,22 @@ impl Tensor {
                 false,
             );
         } else {
+            // One product per batch entry; small entries are spread over the pool.
             let b_step = if rb == 2 { 0 } else { k * n };
-            for i in 0..batch {
-                gemm(
-                    m,
-                    k,
-                    n,
-                    &self.data()[i * m * k..(i + 1) * m * k],
-                    ta,
-                    &other.data()[i * b_step..i * b_step + k * n],
-                    tb,
-                    &mut c[i * m * n..(i + 1) * m * n],
-                    false,
-                );
-            }
+            gemm_batched(
+                batch,
+                m,
+                k,
+                n,
+                self.data(),
+                m * k,
+                ta,
+                other.data(),
+                b_step,
+                tb,
+                &mut c,
+                false,
+            );
         }
         Tensor::from_vec(c, &out_shape)
     }
