@@ -24,20 +24,27 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-/// Median wall time in ms of `f` over `reps` runs after `warm` warm-up runs.
-fn time_ms(warm: usize, reps: usize, mut f: impl FnMut()) -> f64 {
+/// Wall times in ms of `f` over `reps` runs after `warm` warm-up runs.
+fn samples_ms(warm: usize, reps: usize, mut f: impl FnMut()) -> Vec<f64> {
     for _ in 0..warm {
         f();
     }
-    median(
-        (0..reps)
-            .map(|_| {
-                let t0 = Instant::now();
-                f();
-                t0.elapsed().as_secs_f64() * 1e3
-            })
-            .collect(),
-    )
+    (0..reps)
+        .map(|_| {
+            let t0 = Instant::now();
+            f();
+            t0.elapsed().as_secs_f64() * 1e3
+        })
+        .collect()
+}
+
+/// Median wall time in ms of `f` over `reps` runs after `warm` warm-up runs.
+fn time_ms(warm: usize, reps: usize, f: impl FnMut()) -> f64 {
+    median(samples_ms(warm, reps, f))
+}
+
+fn min(v: &[f64]) -> f64 {
+    v.iter().copied().fold(f64::INFINITY, f64::min)
 }
 
 /// Median ms of `op`'s forward + backward on fresh parameter inputs, with the cost of
@@ -61,17 +68,21 @@ fn run(d: usize, heads: usize, ff: usize, torch: &str, torch_fwd: &str, steps: u
     let block = EncoderBlock::new(d, heads, ff, 1);
     let x = Var::constant(Tensor::randn(&[B, T, d], 2));
     let mut seed = 0u64;
-    let step_ms = time_ms(3, steps, || {
+    let step = samples_ms(3, steps, || {
         seed += 10;
         let loss = block.forward(&x, P, seed, None).square().mean();
         std::hint::black_box(loss.backward());
     });
-    let fwd_ms = time_ms(3, steps, || {
+    let fwd = samples_ms(3, steps, || {
         std::hint::black_box(no_grad(|| block.forward(&x, 0.0, 0, None)));
     });
+    let (step_ms, fwd_ms) = (median(step.clone()), median(fwd.clone()));
     println!(
-        "encoder block d={d} heads={heads} ff={ff} B={B} T={T}: forward+backward {step_ms:.2} ms/step \
-         (PyTorch {torch} ms); forward only, eval {fwd_ms:.2} ms (PyTorch eval fast path {torch_fwd} ms)"
+        "encoder block d={d} heads={heads} ff={ff} B={B} T={T}: forward+backward median {step_ms:.2} ms/step \
+         (min {:.2}; PyTorch {torch} ms); forward only, eval, median {fwd_ms:.2} ms (min {:.2}; \
+         PyTorch eval fast path {torch_fwd} ms)",
+        min(&step),
+        min(&fwd)
     );
 
     // Where the time goes: each op alone at the block's shapes, times its count.

@@ -383,6 +383,27 @@ mod tests {
     }
 
     #[test]
+    fn backward_frees_every_saved_value() {
+        let w = Var::param(Tensor::randn(&[4, 4], 1));
+        let x = Var::constant(Tensor::randn(&[3, 4], 2));
+        let h = x.matmul(&w).tanh();
+        let loss = h.mul(&h).exp().sum();
+        // The nodes hold shared handles to w's value (and to intermediate values).
+        assert!(Arc::strong_count(&w.value()) > 2);
+        let hv = h.value();
+        assert!(Arc::strong_count(&hv) > 2, "h is saved by tanh and mul");
+        drop(h);
+        let _ = loss.backward();
+        // After backward only the Vars themselves (and our probes) hold values.
+        assert_eq!(Arc::strong_count(&w.value()), 2);
+        assert_eq!(
+            Arc::strong_count(&hv),
+            1,
+            "an intermediate is freed with its nodes"
+        );
+    }
+
+    #[test]
     fn no_grad_records_nothing_and_constants_are_free() {
         let x = Var::param(Tensor::ones(&[3]));
         let c = Var::constant(Tensor::ones(&[3]));

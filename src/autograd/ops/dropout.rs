@@ -55,6 +55,14 @@ pub(crate) fn apply(x: &mut [f32], mask: &[u8], scale: f32) {
     }
 }
 
+/// [`apply`] over a whole tensor, in parallel when large.
+fn apply_par(x: &mut [f32], mask: &[u8], scale: f32) {
+    super::par_chunks(x, |off, c| {
+        let n = c.len();
+        apply(c, &mask[off..off + n], scale)
+    });
+}
+
 impl Var {
     /// Dropout with probability `p` and stream `seed` (use a fresh seed per call and step).
     pub fn dropout(&self, p: f32, seed: u64) -> Var {
@@ -64,9 +72,9 @@ impl Var {
         let mask = dropout_mask(self.numel(), p, seed);
         let scale = 1.0 / (1.0 - p);
         let mut y: Tensor = (*self.value()).clone();
-        apply(y.data_mut(), &mask, scale);
+        apply_par(y.data_mut(), &mask, scale);
         Var::from_op(y, &[self], move |mut g| {
-            apply(g.data_mut(), &mask, scale);
+            apply_par(g.data_mut(), &mask, scale);
             vec![Some(g)]
         })
     }

@@ -8,27 +8,32 @@
 
 use std::sync::Arc;
 
-use super::{reduce_to, zip_into};
+use super::{par_chunks, par_zip, reduce_to, zip_into};
 use crate::autograd::tape::{needs_grad, Var};
-use crate::tensor::ops::zip_broadcast;
 use crate::tensor::Tensor;
 
 /// `y = f(x)` elementwise with `dy/dx = df(x, y)`; saves `x` and `y` (shared, not copied).
 pub(crate) fn unary(
     x: &Var,
-    f: impl Fn(f32) -> f32,
-    df: impl Fn(f32, f32) -> f32 + 'static,
+    f: impl Fn(f32) -> f32 + Sync,
+    df: impl Fn(f32, f32) -> f32 + Sync + 'static,
 ) -> Var {
     let xv = x.value();
-    let y = Arc::new(xv.map(f));
+    let mut y = (*xv).clone();
+    par_chunks(y.data_mut(), |_, c| c.iter_mut().for_each(|v| *v = f(*v)));
+    let y = Arc::new(y);
     if !needs_grad(&[x]) {
         return Var::untracked(y);
     }
     let ys = y.clone();
     Var::from_op(y, &[x], move |mut g| {
-        for ((gi, &xi), &yi) in g.data_mut().iter_mut().zip(xv.data()).zip(ys.data()) {
-            *gi *= df(xi, yi);
-        }
+        par_chunks(g.data_mut(), |off, c| {
+            let n = c.len();
+            let (xs, yv) = (&xv.data()[off..off + n], &ys.data()[off..off + n]);
+            for ((gi, &xi), &yi) in c.iter_mut().zip(xs).zip(yv) {
+                *gi *= df(xi, yi);
+            }
+        });
         vec![Some(g)]
     })
 }
@@ -47,7 +52,7 @@ impl Var {
     /// `self + other`, broadcasting.
     pub fn add(&self, other: &Var) -> Var {
         let (a, b) = (self.value(), other.value());
-        let y = zip_broadcast(&a, &b, "add", |x, y| x + y);
+        let y = par_zip(&a, &b, "add", |x, y| x + y);
         let (na, nb) = (self.requires_grad(), other.requires_grad());
         let (sa, sb) = (a.shape().to_vec(), b.shape().to_vec());
         Var::from_op(y, &[self, other], move |g| {
@@ -59,7 +64,7 @@ impl Var {
     /// `self - other`, broadcasting.
     pub fn sub(&self, other: &Var) -> Var {
         let (a, b) = (self.value(), other.value());
-        let y = zip_broadcast(&a, &b, "sub", |x, y| x - y);
+        let y = par_zip(&a, &b, "sub", |x, y| x - y);
         let (na, nb) = (self.requires_grad(), other.requires_grad());
         let (sa, sb) = (a.shape().to_vec(), b.shape().to_vec());
         Var::from_op(y, &[self, other], move |g| {
@@ -75,7 +80,7 @@ impl Var {
     /// `self * other`, broadcasting.
     pub fn mul(&self, other: &Var) -> Var {
         let (a, b) = (self.value(), other.value());
-        let y = zip_broadcast(&a, &b, "mul", |x, y| x * y);
+        let y = par_zip(&a, &b, "mul", |x, y| x * y);
         let (na, nb) = (self.requires_grad(), other.requires_grad());
         Var::from_op(y, &[self, other], move |g| {
             let (ga, gb) = split(g, na, nb);
@@ -94,7 +99,7 @@ impl Var {
     /// `self / other`, broadcasting.
     pub fn div(&self, other: &Var) -> Var {
         let (a, b) = (self.value(), other.value());
-        let y = Arc::new(zip_broadcast(&a, &b, "div", |x, y| x / y));
+        let y = Arc::new(par_zip(&a, &b, "div", |x, y| x / y));
         let (na, nb) = (self.requires_grad(), other.requires_grad());
         let ys = y.clone();
         Var::from_op(y, &[self, other], move |g| {
