@@ -9,10 +9,12 @@
 //! Shape letters used throughout the crate: B batch, T time (frames or tokens),
 //! C channels, N persons, H history frames, K future frames, D feature width.
 
+pub mod broadcast;
 pub mod gemm;
 pub mod kernels;
 pub mod ops;
 pub mod rng;
+pub mod shape;
 
 pub use gemm::Transpose;
 pub use rng::{CounterRng, SeededRng};

@@ -2,126 +2,9 @@
 //! shape moves and matrix products. The autograd ops call these for their
 //! forward and backward passes.
 
+pub use super::broadcast::{broadcast_shape, sum_to_shape, zip_broadcast, zip_broadcast_par};
 use super::gemm::{gemm, gemm_batched, Transpose};
-use super::{numel, strides, Tensor};
-
-/// The NumPy broadcast of two shapes (trailing axes aligned; size-1 axes stretch).
-/// Panics with `op` and both shapes when they are incompatible.
-pub fn broadcast_shape(a: &[usize], b: &[usize], op: &str) -> Vec<usize> {
-    let r = a.len().max(b.len());
-    let mut out = vec![0; r];
-    for i in 0..r {
-        let da = if i + a.len() >= r {
-            a[i + a.len() - r]
-        } else {
-            1
-        };
-        let db = if i + b.len() >= r {
-            b[i + b.len() - r]
-        } else {
-            1
-        };
-        out[i] = if da == db || db == 1 {
-            da
-        } else if da == 1 {
-            db
-        } else {
-            panic!("{op}: shapes {a:?} and {b:?} do not broadcast");
-        };
-    }
-    out
-}
-
-/// Strides of `shape` read as if broadcast to `out` (0 on stretched axes).
-fn broadcast_strides(shape: &[usize], out: &[usize]) -> Vec<usize> {
-    let s = strides(shape);
-    let off = out.len() - shape.len();
-    (0..out.len())
-        .map(|i| {
-            if i < off || shape[i - off] == 1 {
-                0
-            } else {
-                s[i - off]
-            }
-        })
-        .collect()
-}
-
-/// Applies `f` elementwise over the broadcast of `a` and `b`.
-pub fn zip_broadcast(a: &Tensor, b: &Tensor, op: &str, f: impl Fn(f32, f32) -> f32) -> Tensor {
-    if a.shape() == b.shape() {
-        let data = a
-            .data()
-            .iter()
-            .zip(b.data())
-            .map(|(&x, &y)| f(x, y))
-            .collect();
-        return Tensor::from_vec(data, a.shape());
-    }
-    let out = broadcast_shape(a.shape(), b.shape(), op);
-    let n = numel(&out);
-    // Fast path: b is a trailing block repeated over a (e.g. [B,T,C] + [C]).
-    if out == a.shape() && b.numel() > 0 && a.shape().ends_with(b.shape()) {
-        let bn = b.numel();
-        let mut data = Vec::with_capacity(n);
-        for chunk in a.data().chunks(bn) {
-            data.extend(chunk.iter().zip(b.data()).map(|(&x, &y)| f(x, y)));
-        }
-        return Tensor::from_vec(data, &out);
-    }
-    let sa = broadcast_strides(a.shape(), &out);
-    let sb = broadcast_strides(b.shape(), &out);
-    let mut data = Vec::with_capacity(n);
-    let mut idx = vec![0usize; out.len()];
-    let (mut ia, mut ib) = (0usize, 0usize);
-    for _ in 0..n {
-        data.push(f(a.data()[ia], b.data()[ib]));
-        // Odometer increment over the output index.
-        for ax in (0..out.len()).rev() {
-            idx[ax] += 1;
-            ia += sa[ax];
-            ib += sb[ax];
-            if idx[ax] < out[ax] {
-                break;
-            }
-            ia -= sa[ax] * out[ax];
-            ib -= sb[ax] * out[ax];
-            idx[ax] = 0;
-        }
-    }
-    Tensor::from_vec(data, &out)
-}
-
-/// Sums `t` down to `shape`, undoing a broadcast (the backward of every
-/// broadcasting binary op). `shape` must broadcast to `t`'s shape.
-pub fn sum_to_shape(t: &Tensor, shape: &[usize]) -> Tensor {
-    if t.shape() == shape {
-        return t.clone();
-    }
-    let out = t.shape();
-    assert_eq!(
-        broadcast_shape(out, shape, "sum_to_shape"),
-        out,
-        "sum_to_shape: {shape:?} does not broadcast to {out:?}"
-    );
-    let mut acc = vec![0.0f32; numel(shape)];
-    let s = broadcast_strides(shape, out);
-    let mut idx = vec![0usize; out.len()];
-    let mut j = 0usize;
-    for &v in t.data() {
-        acc[j] += v;
-        for ax in (0..out.len()).rev() {
-            idx[ax] += 1;
-            j += s[ax];
-            if idx[ax] < out[ax] {
-                break;
-            }
-            j -= s[ax] * out[ax];
-            idx[ax] = 0;
-        }
-    }
-    Tensor::from_vec(acc, shape)
-}
+use super::{numel, Tensor};
 
 impl Tensor {
     /// Applies `f` to every element.
@@ -131,22 +14,22 @@ impl Tensor {
 
     /// `self + other`, broadcasting.
     pub fn add(&self, other: &Tensor) -> Tensor {
-        zip_broadcast(self, other, "add", |x, y| x + y)
+        zip_broadcast_par(self, other, "add", |x, y| x + y)
     }
 
     /// `self - other`, broadcasting.
     pub fn sub(&self, other: &Tensor) -> Tensor {
-        zip_broadcast(self, other, "sub", |x, y| x - y)
+        zip_broadcast_par(self, other, "sub", |x, y| x - y)
     }
 
     /// `self * other`, broadcasting.
     pub fn mul(&self, other: &Tensor) -> Tensor {
-        zip_broadcast(self, other, "mul", |x, y| x * y)
+        zip_broadcast_par(self, other, "mul", |x, y| x * y)
     }
 
     /// `self / other`, broadcasting.
     pub fn div(&self, other: &Tensor) -> Tensor {
-        zip_broadcast(self, other, "div", |x, y| x / y)
+        zip_broadcast_par(self, other, "div", |x, y| x / y)
     }
 
     /// `self * s`.
@@ -180,7 +63,7 @@ impl Tensor {
     }
 
     /// Splits the shape around `axis` into (outer, len, inner) element counts.
-    fn around(&self, axis: usize, op: &str) -> (usize, usize, usize) {
+    pub(crate) fn around(&self, axis: usize, op: &str) -> (usize, usize, usize) {
         assert!(
             axis < self.rank(),
             "{op}: axis {axis} out of range for shape {:?}",
@@ -191,6 +74,11 @@ impl Tensor {
         (outer, self.shape()[axis], inner)
     }
 
+    /// Reduces along `axis` with `f` from `init`. Layout `[outer, len, inner]`
+    /// around the axis: when `inner == 1` (the last axis) each output is one
+    /// contiguous row folded by `row` (spread over the pool when large, one
+    /// row per thread, so the bits do not depend on the thread count);
+    /// otherwise whole `inner`-long rows are combined in order.
     fn reduce_axis(
         &self,
         axis: usize,
@@ -198,16 +86,31 @@ impl Tensor {
         op: &str,
         init: f32,
         f: impl Fn(f32, f32) -> f32,
+        row: impl Fn(&[f32]) -> f32 + Sync,
     ) -> Tensor {
         let (outer, len, inner) = self.around(axis, op);
         let mut out = vec![init; outer * inner];
         let d = self.data();
-        for o in 0..outer {
-            for l in 0..len {
-                let row = &d[(o * len + l) * inner..(o * len + l + 1) * inner];
-                let acc = &mut out[o * inner..(o + 1) * inner];
-                for (a, &v) in acc.iter_mut().zip(row) {
-                    *a = f(*a, v);
+        if inner == 1 && len > 0 {
+            if d.len() >= 1 << 16 {
+                use rayon::prelude::*;
+                out.par_iter_mut()
+                    .enumerate()
+                    .with_min_len(((1 << 14) / len).max(1))
+                    .for_each(|(o, v)| *v = row(&d[o * len..(o + 1) * len]));
+            } else {
+                for (o, v) in out.iter_mut().enumerate() {
+                    *v = row(&d[o * len..(o + 1) * len]);
+                }
+            }
+        } else {
+            for o in 0..outer {
+                for l in 0..len {
+                    let src = &d[(o * len + l) * inner..(o * len + l + 1) * inner];
+                    let acc = &mut out[o * inner..(o + 1) * inner];
+                    for (a, &v) in acc.iter_mut().zip(src) {
+                        *a = f(*a, v);
+                    }
                 }
             }
         }
@@ -222,125 +125,32 @@ impl Tensor {
 
     /// Sum along `axis`.
     pub fn sum_axis(&self, axis: usize, keepdim: bool) -> Tensor {
-        self.reduce_axis(axis, keepdim, "sum_axis", 0.0, |a, v| a + v)
+        self.reduce_axis(
+            axis,
+            keepdim,
+            "sum_axis",
+            0.0,
+            |a, v| a + v,
+            super::kernels::sum_lanes,
+        )
     }
 
     /// Mean along `axis`.
     pub fn mean_axis(&self, axis: usize, keepdim: bool) -> Tensor {
-        let len = self.shape()[axis.min(self.rank().saturating_sub(1))].max(1) as f32;
-        self.sum_axis(axis, keepdim).scale(1.0 / len)
+        let (_, len, _) = self.around(axis, "mean_axis");
+        self.sum_axis(axis, keepdim).scale(1.0 / len.max(1) as f32)
     }
 
     /// Maximum along `axis`.
     pub fn max_axis(&self, axis: usize, keepdim: bool) -> Tensor {
-        self.reduce_axis(axis, keepdim, "max_axis", f32::NEG_INFINITY, f32::max)
-    }
-
-    /// Reorders the axes: output axis `i` is input axis `perm[i]`.
-    pub fn permute(&self, perm: &[usize]) -> Tensor {
-        let r = self.rank();
-        let mut seen = vec![false; r];
-        assert!(
-            perm.len() == r
-                && perm
-                    .iter()
-                    .all(|&p| p < r && !std::mem::replace(&mut seen[p], true)),
-            "permute: {perm:?} is not a permutation of the axes of {:?}",
-            self.shape()
-        );
-        let out_shape: Vec<usize> = perm.iter().map(|&p| self.shape()[p]).collect();
-        let in_strides = strides(self.shape());
-        let s: Vec<usize> = perm.iter().map(|&p| in_strides[p]).collect();
-        let n = self.numel();
-        let mut data = Vec::with_capacity(n);
-        let mut idx = vec![0usize; r];
-        let mut src = 0usize;
-        for _ in 0..n {
-            data.push(self.data()[src]);
-            for ax in (0..r).rev() {
-                idx[ax] += 1;
-                src += s[ax];
-                if idx[ax] < out_shape[ax] {
-                    break;
-                }
-                src -= s[ax] * out_shape[ax];
-                idx[ax] = 0;
-            }
-        }
-        Tensor::from_vec(data, &out_shape)
-    }
-
-    /// Swaps axes `a` and `b`.
-    pub fn transpose(&self, a: usize, b: usize) -> Tensor {
-        let mut perm: Vec<usize> = (0..self.rank()).collect();
-        perm.swap(a, b);
-        self.permute(&perm)
-    }
-
-    /// Elements `start..start+len` along `axis`.
-    pub fn narrow(&self, axis: usize, start: usize, len: usize) -> Tensor {
-        let (outer, dim, inner) = self.around(axis, "narrow");
-        assert!(
-            start + len <= dim,
-            "narrow: range {start}..{} out of bounds for axis {axis} of {:?}",
-            start + len,
-            self.shape()
-        );
-        let mut data = Vec::with_capacity(outer * len * inner);
-        for o in 0..outer {
-            let base = (o * dim + start) * inner;
-            data.extend_from_slice(&self.data()[base..base + len * inner]);
-        }
-        let mut shape = self.shape().to_vec();
-        shape[axis] = len;
-        Tensor::from_vec(data, &shape)
-    }
-
-    /// Joins tensors along `axis`; all other axes must agree.
-    pub fn concat(parts: &[&Tensor], axis: usize) -> Tensor {
-        assert!(!parts.is_empty(), "concat: no tensors");
-        let first = parts[0].shape();
-        for p in parts {
-            let ok = p.rank() == first.len()
-                && (0..first.len()).all(|i| i == axis || p.shape()[i] == first[i]);
-            assert!(
-                ok,
-                "concat: shapes {first:?} and {:?} differ off axis {axis}",
-                p.shape()
-            );
-        }
-        let (outer, _, inner) = parts[0].around(axis, "concat");
-        let total: usize = parts.iter().map(|p| p.shape()[axis]).sum();
-        let mut data = Vec::with_capacity(outer * total * inner);
-        for o in 0..outer {
-            for p in parts {
-                let len = p.shape()[axis] * inner;
-                data.extend_from_slice(&p.data()[o * len..(o + 1) * len]);
-            }
-        }
-        let mut shape = first.to_vec();
-        shape[axis] = total;
-        Tensor::from_vec(data, &shape)
-    }
-
-    /// Picks entries `idx` along `axis` (an embedding lookup when `axis == 0`).
-    pub fn index_select(&self, axis: usize, idx: &[usize]) -> Tensor {
-        let (outer, dim, inner) = self.around(axis, "index_select");
-        let mut data = Vec::with_capacity(outer * idx.len() * inner);
-        for o in 0..outer {
-            for &i in idx {
-                assert!(
-                    i < dim,
-                    "index_select: index {i} out of range for axis {axis} of {:?}",
-                    self.shape()
-                );
-                let base = (o * dim + i) * inner;
-                data.extend_from_slice(&self.data()[base..base + inner]);
-            }
-        }
-        let mut shape = self.shape().to_vec();
-        shape[axis] = idx.len();
-        Tensor::from_vec(data, &shape)
+        self.reduce_axis(
+            axis,
+            keepdim,
+            "max_axis",
+            f32::NEG_INFINITY,
+            f32::max,
+            |r| r.iter().copied().fold(f32::NEG_INFINITY, f32::max),
+        )
     }
 
     /// Matrix product over the last two axes, with either operand transposed.
