@@ -24,6 +24,18 @@ pub fn fill_keep_mask(out: &mut [u8], start: usize, p: f32, seed: u64) {
     let threshold = (p as f64 * 65536.0).round() as u32;
     let mut e = start;
     let mut i = 0;
+    // Whole hashes first once aligned: four flags per hash, no per-lane bookkeeping.
+    if e % 4 == 0 {
+        let whole = out.len() / 4 * 4;
+        for (j, quad) in out[..whole].chunks_exact_mut(4).enumerate() {
+            let bits = rng.bits((e / 4 + j) as u64);
+            for (l, m) in quad.iter_mut().enumerate() {
+                *m = (((bits >> (16 * l)) & 0xFFFF) as u32 >= threshold) as u8;
+            }
+        }
+        e += whole;
+        i += whole;
+    }
     while i < out.len() {
         let bits = rng.bits((e / 4) as u64);
         let lanes = (4 - e % 4).min(out.len() - i);

@@ -222,6 +222,30 @@ mod tests {
         }
     }
 
+    /// Random broadcast pairs: `b` is a suffix of `a`'s shape with some axes set to 1, on
+    /// either side of the op.
+    #[test]
+    fn binary_ops_on_random_broadcast_shapes() {
+        let mut rng = crate::tensor::SeededRng::new(77);
+        for trial in 0..6u64 {
+            let rank = 1 + rng.below(3);
+            let sa: Vec<usize> = (0..rank).map(|_| 1 + rng.below(4)).collect();
+            let keep = rng.below(rank + 1);
+            let sb: Vec<usize> = sa[rank - keep..]
+                .iter()
+                .map(|&d| if rng.below(3) == 0 { 1 } else { d })
+                .collect();
+            let a = Tensor::randn(&sa, 100 + trial);
+            let b = positive(&Tensor::randn(&sb, 200 + trial));
+            let (x, y) = if trial % 2 == 0 { (&a, &b) } else { (&b, &a) };
+            let y = positive(y);
+            let name = format!("{:?} op {:?}", x.shape(), y.shape());
+            assert_gradients(&format!("add {name}"), |v| v[0].add(&v[1]), &[x, &y]);
+            assert_gradients(&format!("mul {name}"), |v| v[0].mul(&v[1]), &[x, &y]);
+            assert_gradients(&format!("div {name}"), |v| v[0].div(&v[1]), &[x, &y]);
+        }
+    }
+
     #[test]
     fn unary_ops() {
         let x = Tensor::randn(&[3, 5], 3);

@@ -248,6 +248,22 @@ mod tests {
     }
 
     #[test]
+    fn matmul_on_random_shapes() {
+        let mut rng = crate::tensor::SeededRng::new(5);
+        for trial in 0..8u64 {
+            let (m, k, n) = (1 + rng.below(5), 1 + rng.below(5), 1 + rng.below(5));
+            let (ta, tb) = ALL[rng.below(4)];
+            let batch: Vec<usize> = (0..rng.below(3)).map(|_| 1 + rng.below(3)).collect();
+            let shared = rng.below(2) == 0;
+            let a = Tensor::randn(&stored(&batch, m, k, ta), trial);
+            let bb: &[usize] = if shared { &[] } else { &batch };
+            let b = Tensor::randn(&stored(bb, k, n, tb), 50 + trial);
+            let name = format!("matmul {ta:?}{tb:?} {:?} x {:?}", a.shape(), b.shape());
+            assert_gradients(&name, |v| v[0].matmul_t(&v[1], ta, tb), &[&a, &b]);
+        }
+    }
+
+    #[test]
     fn linear_with_and_without_bias() {
         let x = Tensor::randn(&[2, 3, 4], 1);
         let w = Tensor::randn(&[5, 4], 2);

@@ -94,6 +94,22 @@ mod tests {
                 assert_gradients("mean_axis", |v| v[0].mean_axis(axis, keep), &[&x]);
             }
         }
+        let mut rng = crate::tensor::SeededRng::new(9);
+        for trial in 0..4u64 {
+            let shape: Vec<usize> = (0..1 + rng.below(3)).map(|_| 1 + rng.below(4)).collect();
+            let axis = rng.below(shape.len());
+            let t = Tensor::randn(&shape, trial);
+            assert_gradients(
+                "random sum_axis",
+                |v| v[0].sum_axis(axis, trial % 2 == 0),
+                &[&t],
+            );
+            assert_gradients(
+                "random mean_axis",
+                |v| v[0].mean_axis(axis, trial % 2 == 1),
+                &[&t],
+            );
+        }
         let m = crate::autograd::Var::constant(x.clone()).mean_axis(1, false);
         assert_eq!(m.shape(), &[2, 4]);
         let want = (x.data()[1] + x.data()[5] + x.data()[9]) / 3.0;
