@@ -25,7 +25,7 @@ pub fn fill_keep_mask(out: &mut [u8], start: usize, p: f32, seed: u64) {
     let mut e = start;
     let mut i = 0;
     // Whole hashes first once aligned: four flags per hash, no per-lane bookkeeping.
-    if e % 4 == 0 {
+    if e.is_multiple_of(4) {
         let whole = out.len() / 4 * 4;
         for (j, quad) in out[..whole].chunks_exact_mut(4).enumerate() {
             let bits = rng.bits((e / 4 + j) as u64);
