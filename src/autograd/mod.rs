@@ -25,6 +25,8 @@ pub mod gradcheck;
 pub mod ops;
 pub mod tape;
 
-pub use ops::attention::{attention_packed, scaled_dot_product_attention, AttentionMasks};
+pub use ops::attention::{
+    attention_packed, attention_q_kv, attention_qkv, scaled_dot_product_attention, AttentionMasks,
+};
 pub use ops::shape::concat;
 pub use tape::{clear_tape, is_recording, needs_grad, no_grad, tape_len, Gradients, Var};

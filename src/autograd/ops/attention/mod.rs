@@ -12,12 +12,18 @@
 //! Only `P` (`[B, heads, Tq, Tk]`) is saved; the dropout mask is regenerated from its
 //! counter-based stream, and nothing of size `Tq·Tk` is kept per op beyond `P`.
 //!
-//! Two layouts are offered:
+//! The maths run in [`core`] (one task per batch entry, heads read in place through
+//! strides); this file holds the public entry points, which differ only in where q, k and
+//! v are read from and where their gradients go.
+//!
+//! Four entry points are offered:
 //! - [`scaled_dot_product_attention`]: `q` `[B, heads, Tq, dh]`, `k`/`v` `[B, heads, Tk, dh]`,
 //!   output `[B, heads, Tq, dh]` (PyTorch's `F.scaled_dot_product_attention`);
 //! - [`attention_packed`]: `q` `[B, Tq, heads·dh]`, `k`/`v` `[B, Tk, heads·dh]`, output
 //!   `[B, Tq, heads·dh]`, i.e. straight out of and back into Linear layers, which saves the
-//!   split-heads and merge-heads copies.
+//!   split-heads and merge-heads copies;
+//! - [`attention_qkv`]: self-attention from one fused `[B, T, 3·heads·dh]` projection;
+//! - [`attention_q_kv`]: cross-attention from `q` and one fused `[B, Tk, 2·heads·dh]`.
 //!
 //! The dropout draw of weight `(b, h, i, j)` is element `((b·heads + h)·Tq + i)·Tk + j` of
 //! the stream `seed`, exactly what [`Var::dropout`] would draw on a `[B, heads, Tq, Tk]`
@@ -28,12 +34,11 @@
 //! GEMMs on one thread, reading each head in place through strides, so nothing is gathered
 //! or permuted and the bits do not depend on the thread count.
 
-use rayon::prelude::*;
+mod core;
 
-use super::dropout::fill_keep_mask;
+use self::core::{backward_core, check_masks, forward_core, Dims, Operand};
 use crate::autograd::tape::{needs_grad, Var};
-use crate::tensor::gemm::Transpose;
-use crate::tensor::{kernels, Tensor};
+use crate::tensor::Tensor;
 
 /// The masks of one attention call.
 #[derive(Clone, Copy, Debug, Default)]
@@ -45,191 +50,23 @@ pub struct AttentionMasks<'a> {
     pub additive: Option<&'a Tensor>,
 }
 
-#[derive(Clone, Copy, Debug)]
-struct Dims {
-    b: usize,
-    h: usize,
-    tq: usize,
-    tk: usize,
-    dh: usize,
-    packed: bool,
-}
-
-impl Dims {
-    /// Within one batch entry's contiguous block (`[heads, T, dh]` or `[T, heads·dh]`), the
-    /// offset of head `hi`'s first row and the stride between its rows.
-    fn head(&self, hi: usize, t: usize) -> (usize, usize) {
-        if self.packed {
-            (hi * self.dh, self.h * self.dh)
-        } else {
-            (hi * t * self.dh, self.dh)
+/// Rows of `parts` (each `rows × e`) side by side: `[rows, parts.len()·e]`.
+fn side_by_side(parts: &[&[f32]], rows: usize, e: usize) -> Vec<f32> {
+    let mut out = Vec::with_capacity(rows * e * parts.len());
+    for r in 0..rows {
+        for part in parts {
+            out.extend_from_slice(&part[r * e..(r + 1) * e]);
         }
     }
+    out
 }
 
-/// A row-major matrix view for [`gemm_one_thread`]: data from `off`, rows `rs` apart,
-/// read as stored (`N`) or transposed (`T`).
-#[derive(Clone, Copy)]
-struct View<'a> {
-    data: &'a [f32],
-    off: usize,
-    rs: usize,
-    t: Transpose,
-}
-
-fn view(data: &[f32], (off, rs): (usize, usize), t: Transpose) -> View<'_> {
-    View { data, off, rs, t }
-}
-
-/// `C = alpha·op(A)·op(B) + beta·C` on the calling thread, for one head's small matrices
-/// read in place (strided) from the batch block. The heads are already spread over the
-/// pool, so splitting each GEMM again would only add hand-offs; this calls matrixmultiply
-/// directly (its own threading is never enabled in this crate), which gives the same bits
-/// whatever the thread count.
-#[allow(clippy::too_many_arguments)]
-fn gemm_one_thread(
-    m: usize,
-    k: usize,
-    n: usize,
-    alpha: f32,
-    a: View,
-    b: View,
-    beta: f32,
-    c: &mut [f32],
-    (c_off, c_rs): (usize, usize),
-) {
-    // Logical [rows, cols] operand at (off, row stride): strides of element (i, j).
-    let strides = |v: &View| -> (isize, isize) {
-        match v.t {
-            Transpose::N => (v.rs as isize, 1),
-            Transpose::T => (1, v.rs as isize),
-        }
-    };
-    let last = |v: &View, rows: usize, cols: usize| -> usize {
-        let (sr, sc) = strides(v);
-        v.off + (rows.max(1) - 1) * sr as usize + (cols.max(1) - 1) * sc as usize
-    };
-    assert!(
-        last(&a, m, k) < a.data.len()
-            && last(&b, k, n) < b.data.len()
-            && c_off + (m.max(1) - 1) * c_rs + n.max(1) - 1 < c.len(),
-        "attention: head GEMM {m}x{k}x{n} out of bounds"
-    );
-    let (rsa, csa) = strides(&a);
-    let (rsb, csb) = strides(&b);
-    // SAFETY: the last element each operand's strides address was bounds-checked above.
-    unsafe {
-        matrixmultiply::sgemm(
-            m,
-            k,
-            n,
-            alpha,
-            a.data.as_ptr().add(a.off),
-            rsa,
-            csa,
-            b.data.as_ptr().add(b.off),
-            rsb,
-            csb,
-            beta,
-            c.as_mut_ptr().add(c_off),
-            c_rs as isize,
-            1,
-        );
-    }
-}
-
-#[allow(clippy::too_many_arguments)]
-fn fused(q: &Var, k: &Var, v: &Var, d: Dims, masks: AttentionMasks, p: f32, seed: u64) -> Var {
-    assert!(
-        (0.0..1.0).contains(&p),
-        "attention: dropout p = {p} is not in [0, 1)"
-    );
+/// Attention over three separate tensors in the standard layout of `d`.
+fn separate(q: &Var, k: &Var, v: &Var, d: Dims, masks: AttentionMasks, p: f32, seed: u64) -> Var {
+    let masks = check_masks(&d, masks);
     let (qv, kv, vv) = (q.value(), k.value(), v.value());
-    let Dims {
-        b, h, tq, tk, dh, ..
-    } = d;
-    let pad: Option<Vec<bool>> = masks.key_padding.map(|m| {
-        assert_eq!(
-            m.len(),
-            b * tk,
-            "attention: key_padding_mask holds {} values, expected [B, Tk] = [{b}, {tk}]",
-            m.len()
-        );
-        m.to_vec()
-    });
-    if let Some(a) = masks.additive {
-        assert_eq!(
-            a.shape(),
-            &[tq, tk],
-            "attention: additive mask shape {:?}, expected [Tq, Tk] = [{tq}, {tk}]",
-            a.shape()
-        );
-    }
-    let additive = masks.additive.map(|a| a.data().to_vec());
-    let scale = 1.0 / (dh as f32).sqrt();
-    let (qn, kn) = (tq * h * dh, tk * h * dh);
-    let pn = h * tq * tk;
-    let inv_keep = 1.0 / (1.0 - p);
-    // One task per batch entry: its block of every tensor is contiguous in both layouts.
-    let mut out = vec![0.0f32; b * qn];
-    let mut probs = vec![0.0f32; b * pn];
-    out.par_chunks_mut(qn)
-        .zip(probs.par_chunks_mut(pn))
-        .enumerate()
-        .for_each(|(bi, (o, pr))| {
-            let (qb, kb, vb) = (
-                &qv.data()[bi * qn..(bi + 1) * qn],
-                &kv.data()[bi * kn..(bi + 1) * kn],
-                &vv.data()[bi * kn..(bi + 1) * kn],
-            );
-            let mut s = vec![0.0f32; tq * tk];
-            let mut keep = vec![0u8; if p > 0.0 { tq * tk } else { 0 }];
-            for hi in 0..h {
-                let (qh, kh) = (d.head(hi, tq), d.head(hi, tk));
-                gemm_one_thread(
-                    tq,
-                    dh,
-                    tk,
-                    scale,
-                    view(qb, qh, Transpose::N),
-                    view(kb, kh, Transpose::T),
-                    0.0,
-                    &mut s,
-                    (0, tk),
-                );
-                if let Some(pad) = &pad {
-                    let row = &pad[bi * tk..(bi + 1) * tk];
-                    for srow in s.chunks_mut(tk) {
-                        for (x, &hide) in srow.iter_mut().zip(row) {
-                            if hide {
-                                *x = f32::NEG_INFINITY;
-                            }
-                        }
-                    }
-                }
-                let ph = &mut pr[hi * tq * tk..(hi + 1) * tq * tk];
-                kernels::softmax_rows(&s, additive.as_deref(), ph, tk);
-                let weights: &[f32] = if p > 0.0 {
-                    fill_keep_mask(&mut keep, (bi * h + hi) * tq * tk, p, seed);
-                    s.copy_from_slice(ph);
-                    super::dropout::apply(&mut s, &keep, inv_keep);
-                    &s
-                } else {
-                    ph
-                };
-                gemm_one_thread(
-                    tq,
-                    tk,
-                    dh,
-                    1.0,
-                    view(weights, (0, tk), Transpose::N),
-                    view(vb, kh, Transpose::N),
-                    0.0,
-                    o,
-                    qh,
-                );
-            }
-        });
+    let ops = [d.alone(); 3];
+    let (out, probs) = forward_core([&qv, &kv, &vv], ops, &d, &masks, p, seed);
     let y = Tensor::from_vec(out, q.shape());
     if !needs_grad(&[q, k, v]) {
         return Var::untracked(y);
@@ -237,88 +74,7 @@ fn fused(q: &Var, k: &Var, v: &Var, d: Dims, masks: AttentionMasks, p: f32, seed
     let wants = [q.requires_grad(), k.requires_grad(), v.requires_grad()];
     let (q_shape, k_shape) = (q.shape().to_vec(), k.shape().to_vec());
     Var::from_op(y, &[q, k, v], move |g| {
-        let mut dq = vec![0.0f32; b * qn];
-        let mut dk = vec![0.0f32; b * kn];
-        let mut dv = vec![0.0f32; b * kn];
-        dq.par_chunks_mut(qn)
-            .zip(dk.par_chunks_mut(kn))
-            .zip(dv.par_chunks_mut(kn))
-            .enumerate()
-            .for_each(|(bi, ((dqb, dkb), dvb))| {
-                let (qb, kb, vb) = (
-                    &qv.data()[bi * qn..(bi + 1) * qn],
-                    &kv.data()[bi * kn..(bi + 1) * kn],
-                    &vv.data()[bi * kn..(bi + 1) * kn],
-                );
-                let gb = &g.data()[bi * qn..(bi + 1) * qn];
-                let mut pd = vec![0.0f32; tq * tk];
-                let mut dp = vec![0.0f32; tq * tk];
-                let mut ds = vec![0.0f32; tq * tk];
-                let mut keep = vec![0u8; if p > 0.0 { tq * tk } else { 0 }];
-                for hi in 0..h {
-                    let (qh, kh) = (d.head(hi, tq), d.head(hi, tk));
-                    let pr = &probs[(bi * h + hi) * tq * tk..(bi * h + hi + 1) * tq * tk];
-                    let weights: &[f32] = if p > 0.0 {
-                        fill_keep_mask(&mut keep, (bi * h + hi) * tq * tk, p, seed);
-                        pd.copy_from_slice(pr);
-                        super::dropout::apply(&mut pd, &keep, inv_keep);
-                        &pd
-                    } else {
-                        pr
-                    };
-                    // dV = P̃ᵀ dO.
-                    gemm_one_thread(
-                        tk,
-                        tq,
-                        dh,
-                        1.0,
-                        view(weights, (0, tk), Transpose::T),
-                        view(gb, qh, Transpose::N),
-                        0.0,
-                        dvb,
-                        kh,
-                    );
-                    // dP̃ = dO Vᵀ, then back through the dropout mask.
-                    gemm_one_thread(
-                        tq,
-                        dh,
-                        tk,
-                        1.0,
-                        view(gb, qh, Transpose::N),
-                        view(vb, kh, Transpose::T),
-                        0.0,
-                        &mut dp,
-                        (0, tk),
-                    );
-                    if p > 0.0 {
-                        super::dropout::apply(&mut dp, &keep, inv_keep);
-                    }
-                    kernels::softmax_backward_rows(pr, &dp, &mut ds, tk);
-                    // dQ = dS K/√dh, dK = dSᵀ Q/√dh.
-                    gemm_one_thread(
-                        tq,
-                        tk,
-                        dh,
-                        scale,
-                        view(&ds, (0, tk), Transpose::N),
-                        view(kb, kh, Transpose::N),
-                        0.0,
-                        dqb,
-                        qh,
-                    );
-                    gemm_one_thread(
-                        tk,
-                        tq,
-                        dh,
-                        scale,
-                        view(&ds, (0, tk), Transpose::T),
-                        view(qb, qh, Transpose::N),
-                        0.0,
-                        dkb,
-                        kh,
-                    );
-                }
-            });
+        let [dq, dk, dv] = backward_core([&qv, &kv, &vv], ops, &d, &probs, &g, p, seed);
         vec![
             wants[0].then(|| Tensor::from_vec(dq, &q_shape)),
             wants[1].then(|| Tensor::from_vec(dk, &k_shape)),
@@ -362,7 +118,25 @@ pub fn scaled_dot_product_attention(
         dh: qs[3],
         packed: false,
     };
-    fused(q, k, v, d, masks, p, seed)
+    separate(q, k, v, d, masks, p, seed)
+}
+
+/// The dims of packed attention with `heads` heads over `q` `[B, Tq, ·]` and keys
+/// `[B, Tk, ·]` of embedding width `e`, checking the shapes.
+fn packed_dims(op: &str, qs: &[usize], ks: &[usize], e: usize, heads: usize) -> Dims {
+    assert!(
+        qs.len() == 3 && ks.len() == 3 && qs[0] == ks[0] && heads > 0 && e.is_multiple_of(heads),
+        "{op}: q shape {qs:?} and k shape {ks:?} are not [B, Tq, ·] and [B, Tk, ·] \
+         with an embedding of {e} split into {heads} heads"
+    );
+    Dims {
+        b: qs[0],
+        h: heads,
+        tq: qs[1],
+        tk: ks[1],
+        dh: e / heads,
+        packed: true,
+    }
 }
 
 /// Fused attention over `q` `[B, Tq, heads·dh]`, `k`/`v` `[B, Tk, heads·dh]` with `heads`
@@ -379,31 +153,105 @@ pub fn attention_packed(
 ) -> Var {
     let op = "attention_packed";
     check_kv(op, k, v);
-    let (qs, ks) = (q.shape(), k.shape());
-    assert!(
-        qs.len() == 3
-            && ks.len() == 3
-            && qs[0] == ks[0]
-            && qs[2] == ks[2]
-            && heads > 0
-            && qs[2] % heads == 0,
-        "{op}: q shape {qs:?} and k shape {ks:?} are not [B, Tq, heads·dh] and [B, Tk, heads·dh] with {heads} heads"
+    let e = q.shape().last().copied().unwrap_or(0);
+    assert_eq!(
+        k.shape().last(),
+        Some(&e),
+        "{op}: q shape {:?} and k shape {:?} differ in width",
+        q.shape(),
+        k.shape()
     );
-    let d = Dims {
-        b: qs[0],
-        h: heads,
-        tq: qs[1],
-        tk: ks[1],
-        dh: qs[2] / heads,
-        packed: true,
-    };
-    fused(q, k, v, d, masks, p, seed)
+    let d = packed_dims(op, q.shape(), k.shape(), e, heads);
+    separate(q, k, v, d, masks, p, seed)
+}
+
+/// Self-attention straight from a fused input projection: `qkv` `[B, T, 3·E]` holds q, k
+/// and v side by side (PyTorch's `in_proj` order), each `E = heads·dh` wide; returns
+/// `[B, T, E]`. Reads the three in place and returns one `[B, T, 3·E]` gradient, so no
+/// split copies (and no zero-padded gradients of `narrow`) are made.
+pub fn attention_qkv(qkv: &Var, heads: usize, masks: AttentionMasks, p: f32, seed: u64) -> Var {
+    let op = "attention_qkv";
+    let s = qkv.shape();
+    let w = s.last().copied().unwrap_or(0);
+    assert!(
+        w.is_multiple_of(3),
+        "{op}: qkv shape {s:?} is not [B, T, 3·E]"
+    );
+    let e = w / 3;
+    let d = packed_dims(op, s, s, e, heads);
+    let masks = check_masks(&d, masks);
+    let x = qkv.value();
+    let ops = [0, e, 2 * e].map(|col| Operand { width: w, col });
+    let (out, probs) = forward_core([&x, &x, &x], ops, &d, &masks, p, seed);
+    let y = Tensor::from_vec(out, &[d.b, d.tq, e]);
+    if !needs_grad(&[qkv]) {
+        return Var::untracked(y);
+    }
+    Var::from_op(y, &[qkv], move |g| {
+        let [dq, dk, dv] = backward_core([&x, &x, &x], ops, &d, &probs, &g, p, seed);
+        let rows = d.b * d.tq;
+        vec![Some(Tensor::from_vec(
+            side_by_side(&[&dq, &dk, &dv], rows, e),
+            x.shape(),
+        ))]
+    })
+}
+
+/// Cross-attention straight from fused projections: `q` `[B, Tq, E]` and `kv`
+/// `[B, Tk, 2·E]` holding k then v side by side; returns `[B, Tq, E]`, reading k and v in
+/// place and returning one `[B, Tk, 2·E]` gradient for `kv`.
+pub fn attention_q_kv(
+    q: &Var,
+    kv: &Var,
+    heads: usize,
+    masks: AttentionMasks,
+    p: f32,
+    seed: u64,
+) -> Var {
+    let op = "attention_q_kv";
+    let e = q.shape().last().copied().unwrap_or(0);
+    assert_eq!(
+        kv.shape().last(),
+        Some(&(2 * e)),
+        "{op}: kv shape {:?} is not [B, Tk, 2·E] for q shape {:?}",
+        kv.shape(),
+        q.shape()
+    );
+    let d = packed_dims(op, q.shape(), kv.shape(), e, heads);
+    let masks = check_masks(&d, masks);
+    let (qv, kvv) = (q.value(), kv.value());
+    let ops = [
+        d.alone(),
+        Operand {
+            width: 2 * e,
+            col: 0,
+        },
+        Operand {
+            width: 2 * e,
+            col: e,
+        },
+    ];
+    let (out, probs) = forward_core([&qv, &kvv, &kvv], ops, &d, &masks, p, seed);
+    let y = Tensor::from_vec(out, q.shape());
+    if !needs_grad(&[q, kv]) {
+        return Var::untracked(y);
+    }
+    let wants = [q.requires_grad(), kv.requires_grad()];
+    Var::from_op(y, &[q, kv], move |g| {
+        let [dq, dk, dv] = backward_core([&qv, &kvv, &kvv], ops, &d, &probs, &g, p, seed);
+        let rows = d.b * d.tk;
+        vec![
+            wants[0].then(|| Tensor::from_vec(dq, qv.shape())),
+            wants[1].then(|| Tensor::from_vec(side_by_side(&[&dk, &dv], rows, e), kvv.shape())),
+        ]
+    })
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::autograd::gradcheck::assert_gradients;
+    use crate::tensor::Transpose;
 
     /// The same attention from primitive ops: matmul, scale, additive mask, softmax,
     /// dropout, matmul.
@@ -586,5 +434,57 @@ mod tests {
                 &pack(&inputs(b, h, tq, tk, dh)[2]),
             ],
         );
+    }
+
+    #[test]
+    fn fused_projections_match_separate_operands() {
+        let (b, h, tq, tk, dh) = (2, 2, 3, 4, 3);
+        let e = h * dh;
+        let (pad, _) = masks_for(b, tk, tk);
+        let masks = AttentionMasks {
+            key_padding: Some(&pad),
+            additive: None,
+        };
+        // Self-attention from one [B, T, 3E] tensor against narrowed pieces.
+        let qkv = Tensor::randn(&[b, tk, 3 * e], 31);
+        let r = Tensor::randn(&[b, tk, e], 32);
+        let a = Var::param(qkv.clone());
+        let y = attention_qkv(&a, h, masks, 0.2, 5);
+        let ga = y.backward_with(r.clone());
+        let c = Var::param(qkv.clone());
+        let (q, k, v) = (c.narrow(2, 0, e), c.narrow(2, e, e), c.narrow(2, 2 * e, e));
+        let y2 = attention_packed(&q, &k, &v, h, masks, 0.2, 5);
+        assert_eq!(*y.value(), *y2.value(), "same bits as separate operands");
+        let gc = y2.backward_with(r);
+        assert_eq!(
+            ga.get(&a),
+            gc.get(&c),
+            "same gradient as narrow + separate operands"
+        );
+        assert_gradients(
+            "attention_qkv",
+            |x| attention_qkv(&x[0], h, masks, 0.2, 5),
+            &[&qkv],
+        );
+        // Cross-attention from q and one [B, Tk, 2E] tensor.
+        let q = Tensor::randn(&[b, tq, e], 33);
+        let kv = Tensor::randn(&[b, tk, 2 * e], 34);
+        assert_gradients(
+            "attention_q_kv",
+            |x| attention_q_kv(&x[0], &x[1], h, masks, 0.1, 6),
+            &[&q, &kv],
+        );
+        let (qa, kva) = (Var::param(q.clone()), Var::param(kv.clone()));
+        let y = attention_q_kv(&qa, &kva, h, masks, 0.0, 0);
+        let y2 = attention_packed(
+            &qa,
+            &kva.narrow(2, 0, e),
+            &kva.narrow(2, e, e),
+            h,
+            masks,
+            0.0,
+            0,
+        );
+        assert_eq!(*y.value(), *y2.value());
     }
 }
