@@ -12,7 +12,7 @@ mod encoder_block;
 use std::time::Instant;
 
 use encoder_block::EncoderBlock;
-use hint::autograd::{attention_packed, no_grad, AttentionMasks, Var};
+use hint::autograd::{attention_qkv, no_grad, AttentionMasks, Var};
 use hint::tensor::Tensor;
 
 const B: usize = 64;
@@ -43,6 +43,18 @@ fn time_ms(warm: usize, reps: usize, f: impl FnMut()) -> f64 {
     median(samples_ms(warm, reps, f))
 }
 
+/// CPU time (user + system, all threads) this process has used so far, in ms, from
+/// `/proc/self/stat` (clock ticks of 10 ms; `None` off Linux). On a shared, busy machine
+/// wall time includes waiting for other processes, CPU time does not.
+fn cpu_ms() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
+    let rest = &stat[stat.rfind(')')? + 2..];
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks: f64 = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
+    Some(ticks * 10.0)
+}
+
 fn min(v: &[f64]) -> f64 {
     v.iter().copied().fold(f64::INFINITY, f64::min)
 }
@@ -68,11 +80,15 @@ fn run(d: usize, heads: usize, ff: usize, torch: &str, torch_fwd: &str, steps: u
     let block = EncoderBlock::new(d, heads, ff, 1);
     let x = Var::constant(Tensor::randn(&[B, T, d], 2));
     let mut seed = 0u64;
+    let cpu0 = cpu_ms();
     let step = samples_ms(3, steps, || {
         seed += 10;
         let loss = block.forward(&x, P, seed, None).square().mean();
         std::hint::black_box(loss.backward());
     });
+    let cpu_step = cpu_ms()
+        .zip(cpu0)
+        .map(|(b, a)| (b - a) / (steps + 3) as f64);
     let fwd = samples_ms(3, steps, || {
         std::hint::black_box(no_grad(|| block.forward(&x, 0.0, 0, None)));
     });
@@ -84,6 +100,14 @@ fn run(d: usize, heads: usize, ff: usize, torch: &str, torch_fwd: &str, steps: u
         min(&step),
         min(&fwd)
     );
+    if let Some(c) = cpu_step {
+        println!(
+            "  CPU time per forward+backward step, all threads: {c:.1} ms (with {} threads busy, \
+             an idle machine's wall time would be about {:.1} ms)",
+            rayon::current_num_threads(),
+            c / rayon::current_num_threads() as f64
+        );
+    }
 
     // Where the time goes: each op alone at the block's shapes, times its count.
     let reps = steps.max(5);
@@ -91,6 +115,9 @@ fn run(d: usize, heads: usize, ff: usize, torch: &str, torch_fwd: &str, steps: u
     let xd = Tensor::randn(&[B, T, d], 3);
     let xf = Tensor::randn(&[B, T, ff], 4);
     let wdd = Tensor::randn(&[d, d], 5);
+    let w3d = Tensor::randn(&[3 * d, d], 10);
+    let v3d = Tensor::randn(&[3 * d], 11);
+    let x3d = Tensor::randn(&[B, T, 3 * d], 12);
     let wfd = Tensor::randn(&[ff, d], 6);
     let wdf = Tensor::randn(&[d, ff], 7);
     let vd = Tensor::randn(&[d], 8);
@@ -98,8 +125,13 @@ fn run(d: usize, heads: usize, ff: usize, torch: &str, torch_fwd: &str, steps: u
     let lin_b = |v: &[Var]| v[0].linear(&v[1], Some(&v[2]));
     let rows: Vec<(&str, f64, f64)> = vec![
         (
-            "linear x·Wᵀ+b, D→D (q, k, v, out)",
-            4.0,
+            "linear x·Wᵀ+b, D→3D (fused q|k|v)",
+            1.0,
+            op_ms(r, &[xd.clone(), w3d, v3d], lin_b),
+        ),
+        (
+            "linear x·Wᵀ+b, D→D (out)",
+            1.0,
             op_ms(r, &[xd.clone(), wdd, vd.clone()], lin_b),
         ),
         (
@@ -115,8 +147,8 @@ fn run(d: usize, heads: usize, ff: usize, torch: &str, torch_fwd: &str, steps: u
         (
             "attention (fused, dropout on weights)",
             1.0,
-            op_ms(r, &[xd.clone(), xd.clone(), xd.clone()], |v| {
-                attention_packed(&v[0], &v[1], &v[2], heads, AttentionMasks::default(), P, 1)
+            op_ms(r, &[x3d], |v| {
+                attention_qkv(&v[0], heads, AttentionMasks::default(), P, 1)
             }),
         ),
         (
@@ -153,7 +185,7 @@ fn run(d: usize, heads: usize, ff: usize, torch: &str, torch_fwd: &str, steps: u
         ),
     ];
     let total: f64 = rows.iter().map(|(_, n, ms)| n * ms).sum();
-    let matmul: f64 = rows.iter().take(3).map(|(_, n, ms)| n * ms).sum();
+    let matmul: f64 = rows.iter().take(4).map(|(_, n, ms)| n * ms).sum();
     println!("  breakdown (op alone, forward+backward, x count per block):");
     for (name, n, ms) in &rows {
         println!("    {name:<40} {n:>2} x {ms:7.3} ms = {:7.2} ms", n * ms);

@@ -5,7 +5,7 @@
 //! It mirrors PyTorch's `nn.TransformerEncoderLayer(batch_first=True, norm_first=False,
 //! activation="gelu")`:
 //! ```text
-//! a  = MHA(x)                       (q, k, v projections, fused attention, out projection)
+//! a  = MHA(x)                       (fused q|k|v in-projection, fused attention, out projection)
 //! x1 = LN1(x + Dropout(a))
 //! f  = W2 · Dropout(GELU(W1 · x1 + b1)) + b2
 //! y  = LN2(x1 + Dropout(f))
@@ -14,20 +14,17 @@
 
 #![allow(dead_code)]
 
-use hint::autograd::{attention_packed, AttentionMasks, Var};
+use hint::autograd::{attention_qkv, AttentionMasks, Var};
 use hint::tensor::Tensor;
 
 /// Parameters of one block, PyTorch-style shapes (`weight` is `[out, in]`).
 pub struct EncoderBlock {
     /// Number of attention heads.
     pub heads: usize,
-    /// Query, key, value and output projections with their biases.
-    pub wq: Var,
-    pub bq: Var,
-    pub wk: Var,
-    pub bk: Var,
-    pub wv: Var,
-    pub bv: Var,
+    /// The fused query|key|value projection `[3·D, D]` (PyTorch's `in_proj_weight`), the
+    /// output projection, and their biases.
+    pub w_in: Var,
+    pub b_in: Var,
     pub wo: Var,
     pub bo: Var,
     /// LayerNorm after the attention residual.
@@ -61,12 +58,8 @@ impl EncoderBlock {
     pub fn new(d: usize, heads: usize, ff: usize, seed: u64) -> EncoderBlock {
         EncoderBlock {
             heads,
-            wq: weight(d, d, seed),
-            bq: small(d, seed + 1, 0.0),
-            wk: weight(d, d, seed + 2),
-            bk: small(d, seed + 3, 0.0),
-            wv: weight(d, d, seed + 4),
-            bv: small(d, seed + 5, 0.0),
+            w_in: weight(3 * d, d, seed),
+            b_in: small(3 * d, seed + 1, 0.0),
             wo: weight(d, d, seed + 6),
             bo: small(d, seed + 7, 0.0),
             ln1_g: small(d, seed + 8, 1.0),
@@ -83,12 +76,8 @@ impl EncoderBlock {
     /// Every parameter, in a fixed order.
     pub fn params(&self) -> Vec<&Var> {
         vec![
-            &self.wq,
-            &self.bq,
-            &self.wk,
-            &self.bk,
-            &self.wv,
-            &self.bv,
+            &self.w_in,
+            &self.b_in,
             &self.wo,
             &self.bo,
             &self.ln1_g,
@@ -106,22 +95,18 @@ impl EncoderBlock {
     pub fn with_params(&self, p: &[Var]) -> EncoderBlock {
         EncoderBlock {
             heads: self.heads,
-            wq: p[0].clone(),
-            bq: p[1].clone(),
-            wk: p[2].clone(),
-            bk: p[3].clone(),
-            wv: p[4].clone(),
-            bv: p[5].clone(),
-            wo: p[6].clone(),
-            bo: p[7].clone(),
-            ln1_g: p[8].clone(),
-            ln1_b: p[9].clone(),
-            w1: p[10].clone(),
-            b1: p[11].clone(),
-            w2: p[12].clone(),
-            b2: p[13].clone(),
-            ln2_g: p[14].clone(),
-            ln2_b: p[15].clone(),
+            w_in: p[0].clone(),
+            b_in: p[1].clone(),
+            wo: p[2].clone(),
+            bo: p[3].clone(),
+            ln1_g: p[4].clone(),
+            ln1_b: p[5].clone(),
+            w1: p[6].clone(),
+            b1: p[7].clone(),
+            w2: p[8].clone(),
+            b2: p[9].clone(),
+            ln2_g: p[10].clone(),
+            ln2_b: p[11].clone(),
         }
     }
 
@@ -132,10 +117,8 @@ impl EncoderBlock {
             key_padding,
             additive: None,
         };
-        let q = linear(x, &self.wq, &self.bq);
-        let k = linear(x, &self.wk, &self.bk);
-        let v = linear(x, &self.wv, &self.bv);
-        let a = attention_packed(&q, &k, &v, self.heads, masks, p, seed);
+        let qkv = linear(x, &self.w_in, &self.b_in);
+        let a = attention_qkv(&qkv, self.heads, masks, p, seed);
         let a = linear(&a, &self.wo, &self.bo).dropout(p, seed + 1);
         let x1 = x
             .add(&a)
