@@ -257,43 +257,56 @@ pub(super) fn forward_core(
     (out, probs)
 }
 
-/// The backward pass from `g` (standard layout): `dq`, `dk`, `dv`, each in the standard
-/// layout of its own shape (`[B, heads, T, dh]` or `[B, T, E]`), whatever `ops` says
-/// about where the operands were read from.
+/// The backward pass from `g` (the output's gradient, standard layout). The gradient of
+/// operand `X` (q, k, v) has the layout of the tensor it was read from and is written into
+/// buffer `sinks[X]` at the place `ops[X]` describes, so operands read from one fused
+/// tensor get one fused gradient with no copy. Returns the buffers, `B` blocks each.
 #[allow(clippy::too_many_arguments)]
 pub(super) fn backward_core(
     src: [&Tensor; 3],
     ops: [Operand; 3],
+    sinks: [usize; 3],
     d: &Dims,
     probs: &[f32],
     g: &Tensor,
     p: f32,
     seed: u64,
-) -> [Vec<f32>; 3] {
+) -> Vec<Vec<f32>> {
     let Dims {
         b, h, tq, tk, dh, ..
     } = *d;
     let scale = 1.0 / (dh as f32).sqrt();
     let std_op = d.alone();
-    let (qn, kn, vn) = (
+    let blocks = [
         d.block(ops[0], tq),
         d.block(ops[1], tk),
         d.block(ops[2], tk),
-    );
-    let (sq, sk) = (d.block(std_op, tq), d.block(std_op, tk));
+    ];
+    let sq = d.block(std_op, tq);
     let inv_keep = 1.0 / (1.0 - p);
-    let mut dq = vec![0.0f32; b * sq];
-    let mut dk = vec![0.0f32; b * sk];
-    let mut dv = vec![0.0f32; b * sk];
-    dq.par_chunks_mut(sq)
-        .zip(dk.par_chunks_mut(sk))
-        .zip(dv.par_chunks_mut(sk))
+    let n_bufs = sinks.iter().max().map_or(0, |m| m + 1);
+    let mut bufs: Vec<Vec<f32>> = (0..n_bufs)
+        .map(|i| {
+            let x = sinks.iter().position(|&s| s == i).expect("sinks are 0..n");
+            vec![0.0f32; b * blocks[x]]
+        })
+        .collect();
+    // Hand each task its batch entry's block of every buffer.
+    let mut per_batch: Vec<Vec<&mut [f32]>> = (0..b).map(|_| Vec::new()).collect();
+    for (i, buf) in bufs.iter_mut().enumerate() {
+        let x = sinks.iter().position(|&s| s == i).expect("sinks are 0..n");
+        for (bi, chunk) in buf.chunks_mut(blocks[x]).enumerate() {
+            per_batch[bi].push(chunk);
+        }
+    }
+    per_batch
+        .into_par_iter()
         .enumerate()
-        .for_each(|(bi, ((dqb, dkb), dvb))| {
+        .for_each(|(bi, mut out)| {
             let (qb, kb, vb) = (
-                &src[0].data()[bi * qn..(bi + 1) * qn],
-                &src[1].data()[bi * kn..(bi + 1) * kn],
-                &src[2].data()[bi * vn..(bi + 1) * vn],
+                &src[0].data()[bi * blocks[0]..(bi + 1) * blocks[0]],
+                &src[1].data()[bi * blocks[1]..(bi + 1) * blocks[1]],
+                &src[2].data()[bi * blocks[2]..(bi + 1) * blocks[2]],
             );
             let gb = &g.data()[bi * sq..(bi + 1) * sq];
             let mut pd = vec![0.0f32; tq * tk];
@@ -306,7 +319,7 @@ pub(super) fn backward_core(
                     d.head(ops[1], hi, tk),
                     d.head(ops[2], hi, tk),
                 );
-                let (gq, gk) = (d.head(std_op, hi, tq), d.head(std_op, hi, tk));
+                let gq = d.head(std_op, hi, tq);
                 let pr = &probs[(bi * h + hi) * tq * tk..(bi * h + hi + 1) * tq * tk];
                 let weights: &[f32] = if p > 0.0 {
                     fill_keep_mask(&mut keep, (bi * h + hi) * tq * tk, p, seed);
@@ -325,8 +338,8 @@ pub(super) fn backward_core(
                     view(weights, (0, tk), Transpose::T),
                     view(gb, gq, Transpose::N),
                     0.0,
-                    dvb,
-                    gk,
+                    out[sinks[2]],
+                    vh,
                 );
                 // dP̃ = dO Vᵀ, then back through the dropout mask.
                 gemm_one_thread(
@@ -353,8 +366,8 @@ pub(super) fn backward_core(
                     view(&ds, (0, tk), Transpose::N),
                     view(kb, kh, Transpose::N),
                     0.0,
-                    dqb,
-                    gq,
+                    out[sinks[0]],
+                    qh,
                 );
                 gemm_one_thread(
                     tk,
@@ -364,12 +377,12 @@ pub(super) fn backward_core(
                     view(&ds, (0, tk), Transpose::T),
                     view(qb, qh, Transpose::N),
                     0.0,
-                    dkb,
-                    gk,
+                    out[sinks[1]],
+                    kh,
                 );
             }
         });
-    [dq, dk, dv]
+    bufs
 }
 
 #[cfg(test)]

@@ -14,7 +14,8 @@
 //!
 //! The maths run in [`core`] (one task per batch entry, heads read in place through
 //! strides); this file holds the public entry points, which differ only in where q, k and
-//! v are read from and where their gradients go.
+//! v are read from. Each gradient has the layout of the tensor its operand was read from
+//! and is written there directly (a fused `[B, T, 3·E]` input gets one fused gradient).
 //!
 //! Four entry points are offered:
 //! - [`scaled_dot_product_attention`]: `q` `[B, heads, Tq, dh]`, `k`/`v` `[B, heads, Tk, dh]`,
@@ -50,17 +51,6 @@ pub struct AttentionMasks<'a> {
     pub additive: Option<&'a Tensor>,
 }
 
-/// Rows of `parts` (each `rows × e`) side by side: `[rows, parts.len()·e]`.
-fn side_by_side(parts: &[&[f32]], rows: usize, e: usize) -> Vec<f32> {
-    let mut out = Vec::with_capacity(rows * e * parts.len());
-    for r in 0..rows {
-        for part in parts {
-            out.extend_from_slice(&part[r * e..(r + 1) * e]);
-        }
-    }
-    out
-}
-
 /// Attention over three separate tensors in the standard layout of `d`.
 fn separate(q: &Var, k: &Var, v: &Var, d: Dims, masks: AttentionMasks, p: f32, seed: u64) -> Var {
     let masks = check_masks(&d, masks);
@@ -74,7 +64,9 @@ fn separate(q: &Var, k: &Var, v: &Var, d: Dims, masks: AttentionMasks, p: f32, s
     let wants = [q.requires_grad(), k.requires_grad(), v.requires_grad()];
     let (q_shape, k_shape) = (q.shape().to_vec(), k.shape().to_vec());
     Var::from_op(y, &[q, k, v], move |g| {
-        let [dq, dk, dv] = backward_core([&qv, &kv, &vv], ops, &d, &probs, &g, p, seed);
+        let mut bufs = backward_core([&qv, &kv, &vv], ops, [0, 1, 2], &d, &probs, &g, p, seed);
+        let (dv, dk, dq) = (bufs.pop(), bufs.pop(), bufs.pop());
+        let (dq, dk, dv) = (dq.expect("dq"), dk.expect("dk"), dv.expect("dv"));
         vec![
             wants[0].then(|| Tensor::from_vec(dq, &q_shape)),
             wants[1].then(|| Tensor::from_vec(dk, &k_shape)),
@@ -188,12 +180,8 @@ pub fn attention_qkv(qkv: &Var, heads: usize, masks: AttentionMasks, p: f32, see
         return Var::untracked(y);
     }
     Var::from_op(y, &[qkv], move |g| {
-        let [dq, dk, dv] = backward_core([&x, &x, &x], ops, &d, &probs, &g, p, seed);
-        let rows = d.b * d.tq;
-        vec![Some(Tensor::from_vec(
-            side_by_side(&[&dq, &dk, &dv], rows, e),
-            x.shape(),
-        ))]
+        let mut bufs = backward_core([&x, &x, &x], ops, [0, 0, 0], &d, &probs, &g, p, seed);
+        vec![bufs.pop().map(|dqkv| Tensor::from_vec(dqkv, x.shape()))]
     })
 }
 
@@ -238,11 +226,11 @@ pub fn attention_q_kv(
     }
     let wants = [q.requires_grad(), kv.requires_grad()];
     Var::from_op(y, &[q, kv], move |g| {
-        let [dq, dk, dv] = backward_core([&qv, &kvv, &kvv], ops, &d, &probs, &g, p, seed);
-        let rows = d.b * d.tk;
+        let mut bufs = backward_core([&qv, &kvv, &kvv], ops, [0, 1, 1], &d, &probs, &g, p, seed);
+        let (dkv, dq) = (bufs.pop().expect("dkv"), bufs.pop().expect("dq"));
         vec![
             wants[0].then(|| Tensor::from_vec(dq, qv.shape())),
-            wants[1].then(|| Tensor::from_vec(side_by_side(&[&dk, &dv], rows, e), kvv.shape())),
+            wants[1].then(|| Tensor::from_vec(dkv, kvv.shape())),
         ]
     })
 }
