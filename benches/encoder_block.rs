@@ -43,25 +43,26 @@ fn time_ms(warm: usize, reps: usize, f: impl FnMut()) -> f64 {
     median(samples_ms(warm, reps, f))
 }
 
-/// CPU time (user + system, all threads) this process has used so far, in ms, from
-/// `/proc/self/stat` (clock ticks of 10 ms; `None` off Linux). On a shared, busy machine
-/// wall time includes waiting for other processes, CPU time does not.
+/// CPU time this process's threads have run so far, in ms: the sum over
+/// `/proc/self/task/*/schedstat` (nanoseconds; `None` off Linux). On a shared, busy
+/// machine wall time includes waiting for other processes, CPU time does not (it does
+/// include rayon workers spinning briefly while they wait for work).
 fn cpu_ms() -> Option<f64> {
-    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
-    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
-    let rest = &stat[stat.rfind(')')? + 2..];
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    let ticks: f64 = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
-    Some(ticks * 10.0)
+    let mut ns = 0u64;
+    for task in std::fs::read_dir("/proc/self/task").ok()? {
+        let stat = std::fs::read_to_string(task.ok()?.path().join("schedstat")).ok()?;
+        ns += stat.split_whitespace().next()?.parse::<u64>().ok()?;
+    }
+    Some(ns as f64 / 1e6)
 }
 
 fn min(v: &[f64]) -> f64 {
     v.iter().copied().fold(f64::INFINITY, f64::min)
 }
 
-/// Median ms of `op`'s forward + backward on fresh parameter inputs, with the cost of
-/// cloning the seed gradient subtracted.
-fn op_ms(reps: usize, inputs: &[Tensor], op: impl Fn(&[Var]) -> Var) -> f64 {
+/// Median wall ms and mean CPU ms (all threads) of `op`'s forward + backward on fresh
+/// parameter inputs, with the cost of cloning the seed gradient subtracted.
+fn op_ms(reps: usize, inputs: &[Tensor], op: impl Fn(&[Var]) -> Var) -> (f64, f64) {
     let vars: Vec<Var> = inputs.iter().map(|t| Var::param(t.clone())).collect();
     let out_shape = op(&vars).shape().to_vec();
     hint::autograd::clear_tape();
@@ -69,26 +70,35 @@ fn op_ms(reps: usize, inputs: &[Tensor], op: impl Fn(&[Var]) -> Var) -> f64 {
     let clone = time_ms(2, reps, || {
         std::hint::black_box(seed.clone());
     });
+    let c0 = cpu_ms().unwrap_or(0.0);
+    let _ = time_ms(0, reps, || {
+        std::hint::black_box(seed.clone());
+    });
+    let c1 = cpu_ms().unwrap_or(0.0);
     let total = time_ms(2, reps, || {
         let y = op(&vars);
         std::hint::black_box(y.backward_with(seed.clone()));
     });
-    (total - clone).max(0.0)
+    let c2 = cpu_ms().unwrap_or(0.0);
+    let cpu = ((c2 - c1) / (reps + 2) as f64 - (c1 - c0) / reps as f64).max(0.0);
+    ((total - clone).max(0.0), cpu)
 }
 
 fn run(d: usize, heads: usize, ff: usize, torch: &str, torch_fwd: &str, steps: usize) {
     let block = EncoderBlock::new(d, heads, ff, 1);
     let x = Var::constant(Tensor::randn(&[B, T, d], 2));
     let mut seed = 0u64;
-    let cpu0 = cpu_ms();
-    let step = samples_ms(3, steps, || {
+    let mut one_step = || {
         seed += 10;
         let loss = block.forward(&x, P, seed, None).square().mean();
         std::hint::black_box(loss.backward());
-    });
-    let cpu_step = cpu_ms()
-        .zip(cpu0)
-        .map(|(b, a)| (b - a) / (steps + 3) as f64);
+    };
+    for _ in 0..3 {
+        one_step();
+    }
+    let cpu0 = cpu_ms();
+    let step = samples_ms(0, steps, one_step);
+    let cpu_step = cpu_ms().zip(cpu0).map(|(b, a)| (b - a) / steps as f64);
     let fwd = samples_ms(3, steps, || {
         std::hint::black_box(no_grad(|| block.forward(&x, 0.0, 0, None)));
     });
@@ -123,7 +133,7 @@ fn run(d: usize, heads: usize, ff: usize, torch: &str, torch_fwd: &str, steps: u
     let vd = Tensor::randn(&[d], 8);
     let vf = Tensor::randn(&[ff], 9);
     let lin_b = |v: &[Var]| v[0].linear(&v[1], Some(&v[2]));
-    let rows: Vec<(&str, f64, f64)> = vec![
+    let rows: Vec<(&str, f64, (f64, f64))> = vec![
         (
             "linear x·Wᵀ+b, D→3D (fused q|k|v)",
             1.0,
@@ -184,12 +194,25 @@ fn run(d: usize, heads: usize, ff: usize, torch: &str, torch_fwd: &str, steps: u
             op_ms(r, std::slice::from_ref(&xd), |v| v[0].square().mean()),
         ),
     ];
-    let total: f64 = rows.iter().map(|(_, n, ms)| n * ms).sum();
-    let matmul: f64 = rows.iter().take(4).map(|(_, n, ms)| n * ms).sum();
-    println!("  breakdown (op alone, forward+backward, x count per block):");
-    for (name, n, ms) in &rows {
-        println!("    {name:<40} {n:>2} x {ms:7.3} ms = {:7.2} ms", n * ms);
+    let total: f64 = rows.iter().map(|(_, n, (ms, _))| n * ms).sum();
+    let matmul: f64 = rows.iter().take(4).map(|(_, n, (ms, _))| n * ms).sum();
+    let cpu_total: f64 = rows.iter().map(|(_, n, (_, c))| n * c).sum();
+    let cpu_matmul: f64 = rows.iter().take(4).map(|(_, n, (_, c))| n * c).sum();
+    println!(
+        "  breakdown (op alone, forward+backward, x count per block; wall median | CPU all threads):"
+    );
+    for (name, n, (ms, c)) in &rows {
+        println!(
+            "    {name:<40} {n:>2} x {ms:7.3} ms = {:7.2} ms | CPU {:7.2} ms",
+            n * ms,
+            n * c
+        );
     }
+    println!(
+        "  CPU time: Linear layers {cpu_matmul:.1} ms ({:.0}% of the parts), everything else {:.1} ms",
+        100.0 * cpu_matmul / cpu_total.max(1e-9),
+        cpu_total - cpu_matmul
+    );
     // Three GEMMs per Linear (forward, input gradient, weight gradient).
     let gflop = 2.0 * 3.0 * (bt * (4 * d * d + 2 * d * ff)) as f64 / 1e9;
     println!(
