@@ -2,7 +2,9 @@
 //!
 //! - [`tape`]: [`Var`] (a cheap handle to a value in the graph), [`Gradients`], [`no_grad`].
 //! - [`ops`]: the differentiable operations, one file per family, each holding its forward,
-//!   its backward and its gradient checks together.
+//!   its backward and its gradient checks together: elementwise arithmetic with broadcasting,
+//!   matmul (and the fused `linear`), reductions, shape moves, softmax, layer norm,
+//!   activations, dropout, losses and fused scaled-dot-product attention.
 //! - [`gradcheck`]: central finite differences, the independent check every op is tested with.
 //!
 //! A training step reads:
