@@ -23,7 +23,7 @@ mod layer_norm;
 mod softmax;
 
 pub use activation::{
-    erf, erf_naive, gelu_erf_backward_slice, gelu_erf_naive, gelu_erf_slice,
+    erf, erf_naive, exp, gelu_erf_backward_slice, gelu_erf_naive, gelu_erf_slice,
     gelu_tanh_backward_slice, gelu_tanh_naive, gelu_tanh_slice, silu_backward_slice, silu_naive,
     silu_slice,
 };

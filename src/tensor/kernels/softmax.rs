@@ -12,7 +12,7 @@
 //! Backward: softmax `dx = y ⊙ (dy - Σ_j dy_j y_j)`; log-softmax
 //! `dx = dy - exp(y) · Σ_j dy_j`. The mask is a constant and gets no gradient.
 
-use super::{dot_lanes, for_each_row, sum_lanes};
+use super::{dot_lanes, exp, for_each_row, sum_lanes};
 
 /// Checks the lengths shared by the row kernels and returns the number of mask rows.
 fn check(op: &str, x: &[f32], mask: Option<&[f32]>, out: &[f32], c: usize) -> usize {
@@ -78,7 +78,7 @@ pub fn softmax_rows(x: &[f32], mask: Option<&[f32]>, out: &mut [f32], c: usize) 
             return;
         }
         for v in y.iter_mut() {
-            *v = (*v - mx).exp();
+            *v = exp(*v - mx);
         }
         let inv = 1.0 / sum_lanes(y);
         for v in y.iter_mut() {
@@ -102,10 +102,10 @@ pub fn log_softmax_rows(x: &[f32], mask: Option<&[f32]>, out: &mut [f32], c: usi
         let mut chunks = y.chunks_exact(8);
         for ch in &mut chunks {
             for l in 0..8 {
-                acc[l] += (ch[l] - mx).exp();
+                acc[l] += exp(ch[l] - mx);
             }
         }
-        let tail: f32 = chunks.remainder().iter().map(|&v| (v - mx).exp()).sum();
+        let tail: f32 = chunks.remainder().iter().map(|&v| exp(v - mx)).sum();
         let s = ((acc[0] + acc[4]) + (acc[1] + acc[5]))
             + ((acc[2] + acc[6]) + (acc[3] + acc[7]))
             + tail;
@@ -145,7 +145,7 @@ pub fn log_softmax_backward_rows(y: &[f32], dy: &[f32], dx: &mut [f32], c: usize
         let (yr, dr) = (&y[r * c..(r + 1) * c], &dy[r * c..(r + 1) * c]);
         let s = sum_lanes(dr);
         for ((o, &yv), &dv) in g.iter_mut().zip(yr).zip(dr) {
-            *o = dv - yv.exp() * s;
+            *o = dv - exp(yv) * s;
         }
     });
 }
