@@ -58,7 +58,7 @@ pub fn exp(x: f32) -> f32 {
     let s2 = f32::from_bits(((ni - half + 127) as u32) << 23);
     let y = p * s1 * s2;
     // Below LO the result flushes to +0 by masking its bits (NaN passes).
-    let keep = (!(x < LO)) as u32;
+    let keep = (x >= LO || x.is_nan()) as u32;
     f32::from_bits(y.to_bits() & keep.wrapping_neg())
 }
 
