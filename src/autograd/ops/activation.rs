@@ -32,7 +32,11 @@ impl Var {
 
     /// Logistic sigmoid `1 / (1 + e^-x)`.
     pub fn sigmoid(&self) -> Var {
-        unary(self, |x| 1.0 / (1.0 + (-x).exp()), |_, y| y * (1.0 - y))
+        unary(
+            self,
+            |x| 1.0 / (1.0 + kernels::exp(-x)),
+            |_, y| y * (1.0 - y),
+        )
     }
 
     /// GELU with the exact Gaussian CDF, `x·Φ(x)` (PyTorch's default `gelu`).

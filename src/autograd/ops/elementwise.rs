@@ -10,7 +10,7 @@ use std::sync::Arc;
 
 use super::{par_chunks, par_zip, reduce_to, zip_into};
 use crate::autograd::tape::{needs_grad, Var};
-use crate::tensor::Tensor;
+use crate::tensor::{kernels, Tensor};
 
 /// `y = f(x)` elementwise with `dy/dx = df(x, y)`; saves `x` and `y` (shared, not copied).
 pub(crate) fn unary(
@@ -144,9 +144,9 @@ impl Var {
         })
     }
 
-    /// `e^self`.
+    /// `e^self` (the vectorisable [`kernels::exp`], a few ulps from the correctly rounded value).
     pub fn exp(&self) -> Var {
-        unary(self, f32::exp, |_, y| y)
+        unary(self, kernels::exp, |_, y| y)
     }
 
     /// Natural logarithm.
