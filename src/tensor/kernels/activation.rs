@@ -71,6 +71,7 @@ pub fn exp(x: f32) -> f32 {
 /// Further out it uses `1 - erfc |x|` with the Chebyshev-fitted form
 /// `erfc z ≈ t·exp(-z² + P(t))`, `t = 1/(1 + z/2)`, from Numerical Recipes
 /// (relative error of `erfc` below 1.2e-7).
+#[inline(always)]
 pub fn erf(x: f32) -> f32 {
     let ax = x.abs();
     // Both branches are computed and one is selected, so loops over erf vectorise.
@@ -101,18 +102,18 @@ pub fn erf(x: f32) -> f32 {
     }
 }
 
-#[inline]
+#[inline(always)]
 fn gelu_erf_one(x: f32) -> f32 {
     0.5 * x * (1.0 + erf(x * std::f32::consts::FRAC_1_SQRT_2))
 }
 
-#[inline]
+#[inline(always)]
 fn gelu_erf_grad(x: f32) -> f32 {
     let cdf = 0.5 * (1.0 + erf(x * std::f32::consts::FRAC_1_SQRT_2));
     cdf + x * INV_SQRT_2PI * exp(-0.5 * x * x)
 }
 
-#[inline]
+#[inline(always)]
 fn gelu_tanh_one(x: f32) -> f32 {
     let u = SQRT_2_OVER_PI * (x + GELU_TANH_CUBIC * x * x * x);
     0.5 * x * (1.0 + tanh(u))
@@ -120,12 +121,12 @@ fn gelu_tanh_one(x: f32) -> f32 {
 
 /// `tanh u = 1 - 2/(e²ᵘ + 1)`, through [`exp`] (absolute error about 1e-7,
 /// which is what GELU's `1 + tanh` needs). Saturates cleanly to ±1.
-#[inline]
+#[inline(always)]
 fn tanh(u: f32) -> f32 {
     1.0 - 2.0 / (exp(2.0 * u) + 1.0)
 }
 
-#[inline]
+#[inline(always)]
 fn gelu_tanh_grad(x: f32) -> f32 {
     let u = SQRT_2_OVER_PI * (x + GELU_TANH_CUBIC * x * x * x);
     let t = tanh(u);
@@ -133,20 +134,66 @@ fn gelu_tanh_grad(x: f32) -> f32 {
     0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * du
 }
 
-#[inline]
+#[inline(always)]
 fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + exp(-x))
 }
 
-#[inline]
+#[inline(always)]
 fn silu_one(x: f32) -> f32 {
     x * sigmoid(x)
 }
 
-#[inline]
+#[inline(always)]
 fn silu_grad(x: f32) -> f32 {
     let s = sigmoid(x);
     s * (1.0 + x * (1.0 - s))
+}
+
+/// `y[i] = f(x[i])` over one chunk, the loop the compiler vectorises.
+#[inline(always)]
+fn map_plain<F: Fn(f32) -> f32>(x: &[f32], y: &mut [f32], f: &F) {
+    for (o, &v) in y.iter_mut().zip(x) {
+        *o = f(v);
+    }
+}
+
+/// `dx[i] = dy[i] · f(x[i])` over one chunk.
+#[inline(always)]
+fn grad_plain<F: Fn(f32) -> f32>(x: &[f32], dy: &[f32], dx: &mut [f32], f: &F) {
+    // Two simple passes vectorise better than one loop over three slices.
+    map_plain(x, dx, f);
+    for (o, &d) in dx.iter_mut().zip(dy) {
+        *o *= d;
+    }
+}
+
+/// The same loops compiled for AVX2 (8 lanes instead of SSE2's 4). No fused
+/// multiply-adds are formed (Rust never contracts `a * b + c`), so every lane
+/// computes exactly what the SSE2 loop computes: same bits on any machine.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn map_avx2<F: Fn(f32) -> f32>(x: &[f32], y: &mut [f32], f: &F) {
+    map_plain(x, y, f)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn grad_avx2<F: Fn(f32) -> f32>(x: &[f32], dy: &[f32], dx: &mut [f32], f: &F) {
+    grad_plain(x, dy, dx, f)
+}
+
+/// Whether the AVX2 loops may run (detected once by std, then a cached load).
+#[inline]
+fn has_avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx2")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
 }
 
 fn map(op: &str, x: &[f32], y: &mut [f32], f: impl Fn(f32) -> f32 + Sync) {
@@ -157,11 +204,16 @@ fn map(op: &str, x: &[f32], y: &mut [f32], f: impl Fn(f32) -> f32 + Sync) {
         x.len(),
         y.len()
     );
+    let avx2 = has_avx2();
     for_each_chunk(y, |off, ys| {
-        let n = ys.len();
-        for (o, &v) in ys.iter_mut().zip(&x[off..off + n]) {
-            *o = f(v);
+        let xs = &x[off..off + ys.len()];
+        #[cfg(target_arch = "x86_64")]
+        if avx2 {
+            // SAFETY: AVX2 was detected at run time.
+            return unsafe { map_avx2(xs, ys, &f) };
         }
+        let _ = avx2;
+        map_plain(xs, ys, &f)
     });
 }
 
@@ -173,11 +225,17 @@ fn map_grad(op: &str, x: &[f32], dy: &[f32], dx: &mut [f32], f: impl Fn(f32) -> 
         dy.len(),
         dx.len()
     );
+    let avx2 = has_avx2();
     for_each_chunk(dx, |off, gs| {
         let n = gs.len();
-        for ((o, &v), &d) in gs.iter_mut().zip(&x[off..off + n]).zip(&dy[off..off + n]) {
-            *o = d * f(v);
+        let (xs, ds) = (&x[off..off + n], &dy[off..off + n]);
+        #[cfg(target_arch = "x86_64")]
+        if avx2 {
+            // SAFETY: AVX2 was detected at run time.
+            return unsafe { grad_avx2(xs, ds, gs, &f) };
         }
+        let _ = avx2;
+        grad_plain(xs, ds, gs, &f)
     });
 }
 
