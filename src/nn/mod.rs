@@ -1,5 +1,10 @@
 //! Neural-network layers built from autograd ops, the optimiser and checkpoints.
 //!
+//! - [`module`]: the [`module::Module`] trait through which layers report their
+//!   parameters by PyTorch name, the forward context [`module::Ctx`] (train/eval,
+//!   dropout seeds), and glue between autograd parameters and the optimiser.
+//! - [`linear`], [`embedding`]: `Linear`, `Embedding`, positional encodings.
+//! - [`init`]: PyTorch's initialisers.
 //! - [`params`]: hierarchical parameter names mirroring PyTorch module paths,
 //!   the ordered name → tensor map, parameter counting.
 //! - [`optim`]: AdamW with PyTorch's exact semantics, global grad-norm clipping.
@@ -10,6 +15,10 @@
 
 pub mod checkpoint;
 pub mod ema;
+pub mod embedding;
+pub mod init;
+pub mod linear;
+pub mod module;
 pub mod optim;
 pub mod params;
 pub mod schedule;
