@@ -4,6 +4,11 @@
 //!   parameters by PyTorch name, the forward context [`module::Ctx`] (train/eval,
 //!   dropout seeds), and glue between autograd parameters and the optimiser.
 //! - [`linear`], [`embedding`]: `Linear`, `Embedding`, positional encodings.
+//! - [`norm`]: `LayerNorm` and DiT's adaptive layer norm; [`dropout`]: `Dropout`.
+//! - [`attention`]: `MultiheadAttention` with PyTorch's packed projection.
+//! - [`transformer`]: `TransformerEncoderLayer` (post-norm and pre-norm, GELU/ReLU).
+//! - [`skip_transformer`]: DART's skip-connected ("U-Net") transformer stack.
+//! - [`timestep`]: the diffusion timestep embedder.
 //! - [`init`]: PyTorch's initialisers.
 //! - [`params`]: hierarchical parameter names mirroring PyTorch module paths,
 //!   the ordered name → tensor map, parameter counting.
@@ -13,12 +18,18 @@
 //! - [`checkpoint`]: safetensors checkpoints with PyTorch names, config metadata
 //!   and the full training state, saved atomically and loaded with checks.
 
+pub mod attention;
 pub mod checkpoint;
+pub mod dropout;
 pub mod ema;
 pub mod embedding;
 pub mod init;
 pub mod linear;
 pub mod module;
+pub mod norm;
 pub mod optim;
 pub mod params;
 pub mod schedule;
+pub mod skip_transformer;
+pub mod timestep;
+pub mod transformer;

@@ -1,0 +1,250 @@
+//! `MultiheadAttention` with PyTorch's packed parameter layout, so weights map
+//! one to one onto `nn.MultiheadAttention` (batch_first) names:
+//!
+//! | name | shape | role |
+//! |---|---|---|
+//! | `in_proj_weight` | `[3E, E]` | rows `0..E` = W_q, `E..2E` = W_k, `2E..3E` = W_v, each `[out, in]` |
+//! | `in_proj_bias` | `[3E]` | b_q, b_k, b_v |
+//! | `out_proj.weight`, `out_proj.bias` | `[E, E]`, `[E]` | output projection |
+//!
+//! Layout: query `[B, Tq, E]`, key/value `[B, Tk, E]`, key-padding mask
+//! `[B, Tk]` with `true` = ignore that key (PyTorch's convention); output
+//! `[B, Tq, E]`. With H heads of width `dh = E / H`:
+//!
+//! ```text
+//! q = query·W_qᵀ + b_q,  k = key·W_kᵀ + b_k,  v = value·W_vᵀ + b_v
+//! head_h = softmax(q_h k_hᵀ / √dh, keys masked) · v_h       (dropout on the weights in training)
+//! out = concat_h(head_h) · W_oᵀ + b_o
+//! ```
+//!
+//! Self-attention projects q, k and v with one GEMM against the whole packed
+//! weight; cross-attention projects the query with the first E rows and the
+//! memory with the other 2E rows in one GEMM.
+
+use super::init;
+use super::linear::Linear;
+use super::module::{Ctx, Module, ParamVisitor};
+use crate::autograd::{attention_packed, AttentionMasks, Var};
+use crate::tensor::{SeededRng, Tensor, Transpose};
+
+/// Multi-head attention (self or cross), `nn.MultiheadAttention(E, H, dropout, batch_first=True)`.
+pub struct MultiheadAttention {
+    /// `[3E, E]`: W_q, W_k, W_v stacked.
+    pub in_proj_weight: Var,
+    /// `[3E]`: b_q, b_k, b_v stacked.
+    pub in_proj_bias: Var,
+    /// `Linear(E → E)`.
+    pub out_proj: Linear,
+    /// Number of heads H.
+    pub heads: usize,
+    /// Dropout probability on the attention weights (training only).
+    pub dropout: f32,
+}
+
+impl MultiheadAttention {
+    /// PyTorch's init: `in_proj_weight` Xavier-uniform over `[3E, E]`, biases
+    /// zero, `out_proj.weight` the default Linear init. Panics unless H divides E.
+    pub fn new(
+        embed: usize,
+        heads: usize,
+        dropout: f32,
+        rng: &mut SeededRng,
+    ) -> MultiheadAttention {
+        assert!(
+            heads > 0 && embed.is_multiple_of(heads),
+            "MultiheadAttention: {heads} heads do not divide width {embed}"
+        );
+        let in_proj_weight = Var::param(init::xavier_uniform(3 * embed, embed, rng));
+        let mut out_proj = Linear::new(embed, embed, true, rng);
+        out_proj.bias = Some(Var::param(Tensor::zeros(&[embed])));
+        MultiheadAttention {
+            in_proj_weight,
+            in_proj_bias: Var::param(Tensor::zeros(&[3 * embed])),
+            out_proj,
+            heads,
+            dropout,
+        }
+    }
+
+    /// The width E.
+    pub fn embed(&self) -> usize {
+        self.in_proj_weight.shape()[1]
+    }
+
+    /// `x·Wᵀ + b` with rows `start..start+len` of the packed weight and bias.
+    fn project(&self, x: &Var, start: usize, len: usize) -> Var {
+        let w = self.in_proj_weight.narrow(0, start, len);
+        let b = self.in_proj_bias.narrow(0, start, len);
+        x.matmul_t(&w, Transpose::N, Transpose::T).add(&b)
+    }
+
+    /// Self-attention of `x` `[B, T, E]` over itself.
+    pub fn forward_self(&self, ctx: &Ctx, x: &Var, key_padding: Option<&[bool]>) -> Var {
+        let e = self.embed();
+        self.check("x", x);
+        let qkv = self.project(x, 0, 3 * e);
+        let q = qkv.narrow(2, 0, e);
+        let k = qkv.narrow(2, e, e);
+        let v = qkv.narrow(2, 2 * e, e);
+        self.attend(ctx, &q, &k, &v, key_padding)
+    }
+
+    /// Cross-attention of `query` `[B, Tq, E]` over `memory` `[B, Tk, E]`
+    /// (keys and values both from `memory`, as a decoder attends to an encoder).
+    pub fn forward_cross(
+        &self,
+        ctx: &Ctx,
+        query: &Var,
+        memory: &Var,
+        key_padding: Option<&[bool]>,
+    ) -> Var {
+        let e = self.embed();
+        self.check("query", query);
+        self.check("memory", memory);
+        assert_eq!(
+            query.shape()[0],
+            memory.shape()[0],
+            "MultiheadAttention: query {:?} and memory {:?} differ in batch",
+            query.shape(),
+            memory.shape()
+        );
+        let q = self.project(query, 0, e);
+        let kv = self.project(memory, e, 2 * e);
+        let k = kv.narrow(2, 0, e);
+        let v = kv.narrow(2, e, e);
+        self.attend(ctx, &q, &k, &v, key_padding)
+    }
+
+    fn check(&self, what: &str, x: &Var) {
+        assert!(
+            x.shape().len() == 3 && x.shape()[2] == self.embed(),
+            "MultiheadAttention: {what} {:?} is not [B, T, {}]",
+            x.shape(),
+            self.embed()
+        );
+    }
+
+    fn attend(&self, ctx: &Ctx, q: &Var, k: &Var, v: &Var, key_padding: Option<&[bool]>) -> Var {
+        if let Some(m) = key_padding {
+            let (b, tk) = (k.shape()[0], k.shape()[1]);
+            assert_eq!(
+                m.len(),
+                b * tk,
+                "MultiheadAttention: key-padding mask of {} entries is not [B={b}, Tk={tk}]",
+                m.len()
+            );
+        }
+        let masks = AttentionMasks {
+            key_padding,
+            additive: None,
+        };
+        let p = if ctx.is_training() { self.dropout } else { 0.0 };
+        let seed = if p > 0.0 { ctx.next_seed() } else { 0 };
+        let heads = attention_packed(q, k, v, self.heads, masks, p, seed);
+        self.out_proj.forward(&heads)
+    }
+}
+
+impl Module for MultiheadAttention {
+    fn visit_params(&self, v: &mut ParamVisitor) {
+        v.param("in_proj_weight", &self.in_proj_weight);
+        v.param("in_proj_bias", &self.in_proj_bias);
+        v.child("out_proj", &self.out_proj);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::autograd::gradcheck::assert_gradients;
+    use crate::nn::module::named_params;
+
+    fn mha(v: &[Var]) -> MultiheadAttention {
+        MultiheadAttention {
+            in_proj_weight: v[0].clone(),
+            in_proj_bias: v[1].clone(),
+            out_proj: Linear {
+                weight: v[2].clone(),
+                bias: Some(v[3].clone()),
+            },
+            heads: 2,
+            dropout: 0.0,
+        }
+    }
+
+    fn weights() -> [Tensor; 4] {
+        [
+            Tensor::randn(&[12, 4], 1).scale(0.5),
+            Tensor::randn(&[12], 2),
+            Tensor::randn(&[4, 4], 3).scale(0.5),
+            Tensor::randn(&[4], 4),
+        ]
+    }
+
+    #[test]
+    fn names_match_pytorch() {
+        let m = MultiheadAttention::new(8, 2, 0.1, &mut SeededRng::new(0));
+        let names: Vec<String> = named_params(&m, "self_attn")
+            .into_iter()
+            .map(|p| p.0)
+            .collect();
+        assert_eq!(
+            names,
+            [
+                "self_attn.in_proj_weight",
+                "self_attn.in_proj_bias",
+                "self_attn.out_proj.weight",
+                "self_attn.out_proj.bias"
+            ]
+        );
+        assert!(m.in_proj_bias.value().data().iter().all(|&b| b == 0.0));
+    }
+
+    #[test]
+    fn self_attention_equals_cross_attention_over_itself_and_masks_keys() {
+        let w = weights();
+        let vars: Vec<Var> = w.iter().map(|t| Var::constant(t.clone())).collect();
+        let m = mha(&vars);
+        let x = Var::constant(Tensor::randn(&[2, 3, 4], 5));
+        let ctx = Ctx::eval();
+        let a = m.forward_self(&ctx, &x, None).value();
+        let b = m.forward_cross(&ctx, &x, &x, None).value();
+        let err = a
+            .data()
+            .iter()
+            .zip(b.data())
+            .fold(0f32, |e, (p, q)| e.max((p - q).abs()));
+        assert!(err < 1e-6, "{err}");
+        // Changing a padded key's content changes nothing.
+        let mask = [false, false, true, false, false, true];
+        let mem = Tensor::randn(&[2, 3, 4], 6);
+        let mut mem2 = mem.clone();
+        mem2.data_mut()[2 * 4] += 10.0;
+        let q = Var::constant(Tensor::randn(&[2, 2, 4], 7));
+        let y1 = m
+            .forward_cross(&ctx, &q, &Var::constant(mem), Some(&mask))
+            .value();
+        let y2 = m
+            .forward_cross(&ctx, &q, &Var::constant(mem2), Some(&mask))
+            .value();
+        assert_eq!(*y1, *y2);
+    }
+
+    #[test]
+    fn gradients_of_inputs_and_all_weights() {
+        let [a, b, c, d] = weights();
+        let q = Tensor::randn(&[2, 2, 4], 8);
+        let mem = Tensor::randn(&[2, 3, 4], 9);
+        let mask = [false, true, false, false, false, true];
+        assert_gradients(
+            "mha cross",
+            |v| mha(&v[2..]).forward_cross(&Ctx::eval(), &v[0], &v[1], Some(&mask)),
+            &[&q, &mem, &a, &b, &c, &d],
+        );
+        assert_gradients(
+            "mha self",
+            |v| mha(&v[1..]).forward_self(&Ctx::eval(), &v[0], None),
+            &[&mem, &a, &b, &c, &d],
+        );
+    }
+}
