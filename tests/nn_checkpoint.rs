@@ -460,3 +460,69 @@ fn training_state_must_match_the_weights() {
         CheckpointError::WrongShape { .. }
     ));
 }
+
+/// No byte string makes the loader panic: every truncation of a training
+/// checkpoint is an error, and random corruptions of its header (bytes, and
+/// digits changed to other digits, which keeps the JSON valid but makes the
+/// sizes and offsets lie) and of its data either load or give an error.
+#[test]
+fn no_corruption_makes_the_loader_panic() {
+    let dir = scratch("fuzz");
+    let path = dir.join("small.safetensors");
+    let mut p = NamedTensors::new();
+    p.insert("a.weight", Tensor::randn(&[2, 3], 1));
+    p.insert("a.bias", Tensor::randn(&[2], 2));
+    let mut optimizer = AdamW::new(AdamWConfig::default());
+    let (mut q, grads) = (p.clone(), p.clone());
+    optimizer.step_tensors(1e-3, &mut q, &grads);
+    let tr = TrainingState {
+        step: 1,
+        rng_state: SeededRng::new(3).state(),
+        optimizer,
+        ema: Some(Ema::new(0.99, &p)),
+        extra: serde_json::json!({"stage": 2}),
+    };
+    let cfg = ModelConfig {
+        normalisation: BTreeMap::new(),
+        ..config()
+    };
+    checkpoint::save_training(&path, &p, &cfg, &tr).expect("save");
+    let bytes = std::fs::read(&path).expect("read");
+    assert!(checkpoint::load_from_bytes(&path, &bytes).is_ok());
+    let n = u64::from_le_bytes(bytes[..8].try_into().expect("8")) as usize;
+
+    let try_load = |b: &[u8]| {
+        std::panic::catch_unwind(|| checkpoint::load_from_bytes(&path, b).map(|_| ()))
+            .unwrap_or_else(|_| panic!("the loader panicked on {} bytes", b.len()))
+    };
+    for cut in 0..bytes.len() {
+        let r = try_load(&bytes[..cut]);
+        assert!(r.is_err(), "a file cut at {cut} bytes loaded");
+    }
+    let digits: Vec<usize> = (8..8 + n).filter(|&i| bytes[i].is_ascii_digit()).collect();
+    let mut rng = SeededRng::new(11);
+    let (mut ok, mut err) = (0, 0);
+    for trial in 0..3000 {
+        let mut b = bytes.clone();
+        match trial % 3 {
+            0 => {
+                let i = digits[rng.below(digits.len())];
+                b[i] = b'0' + rng.below(10) as u8;
+            }
+            1 => {
+                let i = 8 + rng.below(n);
+                b[i] = rng.below(256) as u8;
+            }
+            _ => {
+                let i = rng.below(b.len());
+                b[i] ^= 1 << rng.below(8);
+            }
+        }
+        match try_load(&b) {
+            Ok(()) => ok += 1,
+            Err(_) => err += 1,
+        }
+    }
+    // Both outcomes occur: flips inside tensor data load fine, header damage does not.
+    assert!(ok > 0 && err > 0, "ok {ok} err {err}");
+}

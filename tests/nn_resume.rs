@@ -3,46 +3,60 @@
 //! optimiser, and 10 more steps. Every source of state takes part: AdamW
 //! moments and per-parameter step counts, the learning-rate schedule, gradient
 //! clipping, the EMA copy, and the trainer's random generator (which draws the
-//! batches).
+//! batches and the dropout seed of every step). The same run gives the same
+//! bits on a rayon pool of one thread and of two.
 
 use hint::autograd::Var;
 use hint::nn::checkpoint::{self, ModelConfig, TrainingState};
 use hint::nn::ema::Ema;
 use hint::nn::linear::Linear;
-use hint::nn::module::{self, Module, ParamVisitor};
+use hint::nn::module::{self, Ctx, Module, ParamVisitor};
 use hint::nn::optim::{clip_grad_norm_named, AdamW, AdamWConfig};
 use hint::nn::params::NamedTensors;
 use hint::nn::schedule::LrSchedule;
+use hint::nn::transformer::{Activation, EncoderLayerConfig, TransformerEncoderLayer};
 use hint::tensor::{SeededRng, Tensor};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 const TOTAL: u64 = 20;
 
-/// A two-layer net with a squaring non-linearity, `[B, 4] → [B, 2]`.
+/// `Linear → TransformerEncoderLayer (dropout 0.1) → Linear`, `[B, T, 4] → [B, T, 2]`.
 struct Tiny {
-    fc1: Linear,
-    fc2: Linear,
+    embed: Linear,
+    layer: TransformerEncoderLayer,
+    head: Linear,
 }
 
 impl Tiny {
     fn new(seed: u64) -> Tiny {
         let mut rng = SeededRng::new(seed);
+        let cfg = EncoderLayerConfig {
+            d_model: 8,
+            heads: 2,
+            ff: 16,
+            dropout: 0.1,
+            activation: Activation::Gelu,
+            norm_first: false,
+            eps: 1e-5,
+        };
         Tiny {
-            fc1: Linear::new(4, 8, true, &mut rng),
-            fc2: Linear::new(8, 2, true, &mut rng),
+            embed: Linear::new(4, 8, true, &mut rng),
+            layer: TransformerEncoderLayer::new(cfg, &mut rng),
+            head: Linear::new(8, 2, true, &mut rng),
         }
     }
-    fn forward(&self, x: &Var) -> Var {
-        let h = self.fc1.forward(x);
-        self.fc2.forward(&h.mul(&h))
+    fn forward(&self, ctx: &Ctx, x: &Var) -> Var {
+        let h = self.layer.forward(ctx, &self.embed.forward(x), None);
+        self.head.forward(&h)
     }
 }
 
 impl Module for Tiny {
     fn visit_params(&self, v: &mut ParamVisitor) {
-        v.child("fc1", &self.fc1);
-        v.child("fc2", &self.fc2);
+        v.child("embed", &self.embed);
+        v.child("layer", &self.layer);
+        v.child("head", &self.head);
     }
 }
 
@@ -82,18 +96,20 @@ fn fresh(seed: u64) -> Run {
     }
 }
 
-/// One training step: a batch drawn from the run's generator, MSE against a
-/// fixed function of the inputs, clip to norm 0.5, AdamW, EMA.
+/// One training step: a batch and a dropout seed drawn from the run's
+/// generator, MSE against a fixed function of the inputs, clip to norm 0.5,
+/// AdamW, EMA.
 fn train_step(r: &mut Run) {
-    let x = Tensor::from_vec(r.rng.normal_vec(6 * 4), &[6, 4]);
+    let x = Tensor::from_vec(r.rng.normal_vec(3 * 5 * 4), &[3, 5, 4]);
     let target = Tensor::from_vec(
         x.data()
             .chunks(4)
             .flat_map(|c| [c[0] * c[1] - c[2], c[3] * c[3]])
             .collect(),
-        &[6, 2],
+        &[3, 5, 2],
     );
-    let y = r.model.forward(&Var::constant(x));
+    let ctx = Ctx::train(r.rng.next_u64_raw());
+    let y = r.model.forward(&ctx, &Var::constant(x));
     let loss = y.sub(&Var::constant(target)).square().mean();
     r.losses.push(loss.value().item());
     let mut grads = loss.backward();
@@ -127,6 +143,32 @@ fn bits(t: &NamedTensors) -> Vec<(String, Vec<u32>)> {
     v
 }
 
+/// Runs `f` on a fresh rayon pool of `threads` threads (the whole graph is
+/// built and differentiated inside it, as the tape requires).
+fn on_pool<R: Send>(threads: usize, f: impl FnOnce() -> R + Send) -> R {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .expect("rayon pool")
+        .install(f)
+}
+
+fn final_bits(threads: usize) -> (Vec<(String, Vec<u32>)>, Vec<u32>) {
+    on_pool(threads, || {
+        let mut r = fresh(7);
+        for _ in 0..TOTAL {
+            train_step(&mut r);
+        }
+        let losses = r.losses.iter().map(|x| x.to_bits()).collect();
+        (bits(&module::snapshot(&r.params)), losses)
+    })
+}
+
+#[test]
+fn training_bits_do_not_depend_on_the_thread_count() {
+    assert_eq!(final_bits(1), final_bits(2));
+}
+
 #[test]
 fn twenty_steps_equal_ten_save_reload_ten() {
     let mut straight = fresh(7);
@@ -154,8 +196,7 @@ fn twenty_steps_equal_ten_save_reload_ten() {
 
     // A fresh model with a different init, then everything from the file.
     let mut resumed = fresh(99);
-    let ckpt = checkpoint::load_for(&path, &module::shapes(&resumed.params)).expect("load");
-    module::assign(&resumed.params, &ckpt.params);
+    let ckpt = checkpoint::load_into(&path, &resumed.params).expect("load");
     let tr = ckpt.training.expect("training state");
     resumed.opt = tr.optimizer;
     resumed.ema = tr.ema.expect("ema");

@@ -191,7 +191,17 @@ fn is_reserved(name: &str) -> bool {
 /// state with the weights. Use [`Checkpoint::expect_params`] (or
 /// [`load_for`]) to check the weights against a model.
 pub fn load(path: &Path) -> Result<Checkpoint, CheckpointError> {
-    let raw = format::read(path)?;
+    let bytes = std::fs::read(path).map_err(|source| CheckpointError::Io {
+        path: path.to_path_buf(),
+        action: "reading",
+        source,
+    })?;
+    load_from_bytes(path, &bytes)
+}
+
+/// [`load`] on the bytes of a file already in memory; `path` names it in errors.
+pub fn load_from_bytes(path: &Path, bytes: &[u8]) -> Result<Checkpoint, CheckpointError> {
+    let raw = format::parse(path, bytes)?;
     let bad_meta = |detail: String| CheckpointError::BadMetadata {
         path: path.to_path_buf(),
         detail,
@@ -320,6 +330,12 @@ fn training_state(
         });
     }
     let ema = match meta.ema_decay {
+        Some(decay) if !(0.0..=1.0).contains(&decay) => {
+            return Err(CheckpointError::BadMetadata {
+                path: path.to_path_buf(),
+                detail: format!("EMA decay {decay} is not in [0, 1]"),
+            })
+        }
         Some(decay) => {
             let expected = params.shapes();
             check_names_and_shapes(path, &ema_tensors, &expected, EMA_PREFIX)?;
@@ -414,6 +430,18 @@ impl Checkpoint {
     pub fn expect_params(&self, expected: &[(String, Vec<usize>)]) -> Result<(), CheckpointError> {
         check_names_and_shapes(&self.path, &self.params, expected, "")
     }
+}
+
+/// Loads the checkpoint at `path`, checks it against `params` (names and
+/// shapes) and copies its weights into them. Returns the checkpoint for its
+/// config and training state.
+pub fn load_into(
+    path: &Path,
+    params: &[(String, crate::autograd::Var)],
+) -> Result<Checkpoint, CheckpointError> {
+    let c = load_for(path, &crate::nn::module::shapes(params))?;
+    crate::nn::module::assign(params, &c.params);
+    Ok(c)
 }
 
 /// [`load`] followed by [`Checkpoint::expect_params`].
