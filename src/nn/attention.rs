@@ -18,8 +18,9 @@
 //! ```
 //!
 //! Self-attention projects q, k and v with one GEMM against the whole packed
-//! weight; cross-attention projects the query with the first E rows and the
-//! memory with the other 2E rows in one GEMM.
+//! weight; cross-attention (keys and values from one memory) projects the
+//! query with the first E rows and the memory with the other 2E rows in one
+//! GEMM; [`MultiheadAttention::forward_qkv`] takes separate keys and values.
 
 use super::init;
 use super::linear::Linear;
@@ -112,6 +113,33 @@ impl MultiheadAttention {
         let kv = self.project(memory, e, 2 * e);
         let k = kv.narrow(2, 0, e);
         let v = kv.narrow(2, e, e);
+        self.attend(ctx, &q, &k, &v, key_padding)
+    }
+
+    /// General attention with separate `key` and `value` `[B, Tk, E]`, as
+    /// `nn.MultiheadAttention(query, key, value)`.
+    pub fn forward_qkv(
+        &self,
+        ctx: &Ctx,
+        query: &Var,
+        key: &Var,
+        value: &Var,
+        key_padding: Option<&[bool]>,
+    ) -> Var {
+        let e = self.embed();
+        for (what, x) in [("query", query), ("key", key), ("value", value)] {
+            self.check(what, x);
+        }
+        assert!(
+            key.shape() == value.shape() && key.shape()[0] == query.shape()[0],
+            "MultiheadAttention: query {:?}, key {:?}, value {:?} do not agree",
+            query.shape(),
+            key.shape(),
+            value.shape()
+        );
+        let q = self.project(query, 0, e);
+        let k = self.project(key, e, e);
+        let v = self.project(value, 2 * e, e);
         self.attend(ctx, &q, &k, &v, key_padding)
     }
 
@@ -209,12 +237,15 @@ mod tests {
         let ctx = Ctx::eval();
         let a = m.forward_self(&ctx, &x, None).value();
         let b = m.forward_cross(&ctx, &x, &x, None).value();
-        let err = a
-            .data()
-            .iter()
-            .zip(b.data())
-            .fold(0f32, |e, (p, q)| e.max((p - q).abs()));
-        assert!(err < 1e-6, "{err}");
+        let c = m.forward_qkv(&ctx, &x, &x, &x, None).value();
+        for other in [&b, &c] {
+            let err = a
+                .data()
+                .iter()
+                .zip(other.data())
+                .fold(0f32, |e, (p, q)| e.max((p - q).abs()));
+            assert!(err < 1e-6, "{err}");
+        }
         // Changing a padded key's content changes nothing.
         let mask = [false, false, true, false, false, true];
         let mem = Tensor::randn(&[2, 3, 4], 6);
@@ -240,6 +271,11 @@ mod tests {
             "mha cross",
             |v| mha(&v[2..]).forward_cross(&Ctx::eval(), &v[0], &v[1], Some(&mask)),
             &[&q, &mem, &a, &b, &c, &d],
+        );
+        assert_gradients(
+            "mha separate key and value",
+            |v| mha(&v[3..]).forward_qkv(&Ctx::eval(), &v[0], &v[1], &v[2], Some(&mask)),
+            &[&q, &mem, &mem.scale(-0.5), &a, &b, &c, &d],
         );
         assert_gradients(
             "mha self",

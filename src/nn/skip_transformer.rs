@@ -159,6 +159,23 @@ mod tests {
     }
 
     #[test]
+    fn dart_vae_stack_has_pytorchs_parameter_count() {
+        // DART's VAE stack: 7 layers of width 256, ff 1024, 4 heads (METHOD-NOTES §1.2).
+        let cfg = EncoderLayerConfig {
+            d_model: 256,
+            heads: 4,
+            ff: 1024,
+            ..layer()
+        };
+        let s = SkipTransformer::new(cfg, 7, &mut SeededRng::new(0));
+        let (c, f) = (256, 1024);
+        let per_layer = (3 * c * c + 3 * c) + (c * c + c) + (f * c + f) + (c * f + c) + 4 * c;
+        let want = 7 * per_layer + 3 * (2 * c * c + c) + 2 * c;
+        assert_eq!(crate::nn::module::count_params(&s), want);
+        assert_eq!(want, 5_922_816);
+    }
+
+    #[test]
     fn skips_pair_input_blocks_with_output_blocks_in_reverse() {
         let s = SkipTransformer::new(layer(), 5, &mut SeededRng::new(2));
         let ctx = Ctx::eval();
