@@ -26,7 +26,7 @@ use super::init;
 use super::linear::Linear;
 use super::module::{Ctx, Module, ParamVisitor};
 use crate::autograd::{attention_packed, AttentionMasks, Var};
-use crate::tensor::{SeededRng, Tensor, Transpose};
+use crate::tensor::{SeededRng, Tensor};
 
 /// Multi-head attention (self or cross), `nn.MultiheadAttention(E, H, dropout, batch_first=True)`.
 pub struct MultiheadAttention {
@@ -76,7 +76,7 @@ impl MultiheadAttention {
     fn project(&self, x: &Var, start: usize, len: usize) -> Var {
         let w = self.in_proj_weight.narrow(0, start, len);
         let b = self.in_proj_bias.narrow(0, start, len);
-        x.matmul_t(&w, Transpose::N, Transpose::T).add(&b)
+        x.linear(&w, Some(&b))
     }
 
     /// Self-attention of `x` `[B, T, E]` over itself.

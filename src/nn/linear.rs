@@ -3,7 +3,7 @@
 use super::init;
 use super::module::{Module, ParamVisitor};
 use crate::autograd::Var;
-use crate::tensor::{SeededRng, Tensor, Transpose};
+use crate::tensor::{SeededRng, Tensor};
 
 /// A fully connected layer.
 ///
@@ -73,7 +73,7 @@ impl Linear {
         self.weight.shape()[0]
     }
 
-    /// `x · Wᵀ + b` over the last axis: `[.., in] → [.., out]`.
+    /// `x · Wᵀ + b` over the last axis: `[.., in] → [.., out]` (one fused op).
     pub fn forward(&self, x: &Var) -> Var {
         assert!(
             x.shape().len() >= 2 && x.shape().last() == Some(&self.in_features()),
@@ -82,11 +82,7 @@ impl Linear {
             self.in_features(),
             self.weight.shape()
         );
-        let y = x.matmul_t(&self.weight, Transpose::N, Transpose::T);
-        match &self.bias {
-            Some(b) => y.add(b),
-            None => y,
-        }
+        x.linear(&self.weight, self.bias.as_ref())
     }
 }
 
