@@ -22,6 +22,7 @@
 //! query with the first E rows and the memory with the other 2E rows in one
 //! GEMM; [`MultiheadAttention::forward_qkv`] takes separate keys and values.
 
+use super::dropout::Dropout;
 use super::init;
 use super::linear::Linear;
 use super::module::{Ctx, Module, ParamVisitor};
@@ -38,8 +39,8 @@ pub struct MultiheadAttention {
     pub out_proj: Linear,
     /// Number of heads H.
     pub heads: usize,
-    /// Dropout probability on the attention weights (training only).
-    pub dropout: f32,
+    /// Dropout on the attention weights (training only).
+    pub dropout: Dropout,
 }
 
 impl MultiheadAttention {
@@ -63,7 +64,7 @@ impl MultiheadAttention {
             in_proj_bias: Var::param(Tensor::zeros(&[3 * embed])),
             out_proj,
             heads,
-            dropout,
+            dropout: Dropout::new(dropout),
         }
     }
 
@@ -166,7 +167,7 @@ impl MultiheadAttention {
             key_padding,
             additive: None,
         };
-        let p = if ctx.is_training() { self.dropout } else { 0.0 };
+        let p = self.dropout.active_p(ctx);
         let seed = if p > 0.0 { ctx.next_seed() } else { 0 };
         let heads = attention_packed(q, k, v, self.heads, masks, p, seed);
         self.out_proj.forward(&heads)
@@ -196,7 +197,7 @@ mod tests {
                 bias: Some(v[3].clone()),
             },
             heads: 2,
-            dropout: 0.0,
+            dropout: Dropout::new(0.0),
         }
     }
 

@@ -179,6 +179,15 @@ impl PartialEq for NamedTensors {
     }
 }
 
+impl IntoIterator for NamedTensors {
+    type Item = (String, Tensor);
+    type IntoIter = std::vec::IntoIter<(String, Tensor)>;
+    /// The `(name, tensor)` pairs in insertion order, by value.
+    fn into_iter(self) -> Self::IntoIter {
+        self.entries.into_iter()
+    }
+}
+
 impl FromIterator<(String, Tensor)> for NamedTensors {
     fn from_iter<I: IntoIterator<Item = (String, Tensor)>>(iter: I) -> NamedTensors {
         let mut out = NamedTensors::new();

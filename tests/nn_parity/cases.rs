@@ -4,6 +4,7 @@
 use super::harness::Case;
 use hint::autograd::{Gradients, Var};
 use hint::nn::attention::MultiheadAttention;
+use hint::nn::dropout::Dropout;
 use hint::nn::linear::Linear;
 use hint::nn::module::{self, Ctx};
 use hint::nn::norm::LayerNorm;
@@ -181,7 +182,7 @@ fn mha_cross(c: &Case) {
             Some(c.tensor("out_proj_bias", &[e])),
         ),
         heads,
-        dropout: 0.0,
+        dropout: Dropout::new(0.0),
     };
     let q = Var::param(c.tensor("q", &c.shape("q_shape")));
     let kv = Var::param(c.tensor("kv", &c.shape("kv_shape")));

@@ -33,6 +33,11 @@ impl View for F32View<'_> {
         self.0.shape()
     }
     fn data(&self) -> Cow<'_, [u8]> {
+        // safetensors stores little-endian; on a little-endian machine the
+        // tensor's memory already is that byte string.
+        if cfg!(target_endian = "little") {
+            return Cow::Borrowed(bytemuck::cast_slice(self.0.data()));
+        }
         let mut bytes = Vec::with_capacity(self.0.numel() * 4);
         for &x in self.0.data() {
             bytes.extend_from_slice(&x.to_le_bytes());

@@ -134,7 +134,8 @@ fn save(
             "checkpoint::save: parameter `{name}` uses a reserved prefix"
         );
     }
-    let mut extra = NamedTensors::new();
+    // Borrowed, not copied: the optimiser state alone is twice the model.
+    let mut extra: Vec<(String, &Tensor)> = Vec::new();
     let mut metadata = HashMap::new();
     metadata.insert("format".to_string(), "pt".to_string());
     metadata.insert(CONFIG_KEY.to_string(), to_json(config));
@@ -146,8 +147,8 @@ fn save(
                 "checkpoint::save: optimiser state for unknown parameter `{name}`"
             );
             let base = join_name(OPTIMIZER_PREFIX, name);
-            extra.insert(join_name(&base, "exp_avg"), m.exp_avg.clone());
-            extra.insert(join_name(&base, "exp_avg_sq"), m.exp_avg_sq.clone());
+            extra.push((join_name(&base, "exp_avg"), &m.exp_avg));
+            extra.push((join_name(&base, "exp_avg_sq"), &m.exp_avg_sq));
             steps.insert(name.to_string(), m.step);
         }
         if let Some(ema) = &tr.ema {
@@ -156,7 +157,7 @@ fn save(
                     params.contains(name),
                     "checkpoint::save: EMA of unknown parameter `{name}`"
                 );
-                extra.insert(join_name(EMA_PREFIX, name), t.clone());
+                extra.push((join_name(EMA_PREFIX, name), t));
             }
         }
         let meta = TrainingMeta {
@@ -169,7 +170,10 @@ fn save(
         };
         metadata.insert(TRAINING_KEY.to_string(), to_json(&meta));
     }
-    let all: Vec<(&str, &Tensor)> = params.iter().chain(extra.iter()).collect();
+    let all: Vec<(&str, &Tensor)> = params
+        .iter()
+        .chain(extra.iter().map(|(n, t)| (n.as_str(), *t)))
+        .collect();
     let bytes = format::to_bytes(path, &all, metadata)?;
     format::write_atomic(path, &bytes)
 }
@@ -219,24 +223,24 @@ pub fn load_from_bytes(path: &Path, bytes: &[u8]) -> Result<Checkpoint, Checkpoi
     let mut ema_tensors = NamedTensors::new();
     let opt_dot = format!("{OPTIMIZER_PREFIX}.");
     let ema_dot = format!("{EMA_PREFIX}.");
-    for (name, t) in raw.tensors.iter() {
+    let stray: Vec<String> = raw
+        .tensors
+        .names()
+        .filter(|n| is_reserved(n))
+        .map(str::to_string)
+        .collect();
+    for (name, t) in raw.tensors {
         if let Some(rest) = name.strip_prefix(&opt_dot) {
-            opt_tensors.insert(rest, t.clone());
+            opt_tensors.insert(rest, t);
         } else if let Some(rest) = name.strip_prefix(&ema_dot) {
-            ema_tensors.insert(rest, t.clone());
+            ema_tensors.insert(rest, t);
         } else {
-            params.insert(name, t.clone());
+            params.insert(name, t);
         }
     }
 
     let training = match raw.metadata.get(TRAINING_KEY) {
         None => {
-            let stray: Vec<String> = raw
-                .tensors
-                .names()
-                .filter(|n| is_reserved(n))
-                .map(str::to_string)
-                .collect();
             if !stray.is_empty() {
                 return Err(CheckpointError::Unexpected {
                     path: path.to_path_buf(),
