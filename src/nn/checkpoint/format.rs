@@ -132,19 +132,23 @@ pub fn read(path: &Path) -> Result<RawFile, CheckpointError> {
 
 /// [`read`] on bytes already in memory; `path` is only used in errors.
 pub fn parse(path: &Path, bytes: &[u8]) -> Result<RawFile, CheckpointError> {
-    let st = match SafeTensors::deserialize(bytes) {
-        Ok(st) => st,
+    // The reader validates the whole header: offsets back to back, each range
+    // exactly shape × dtype bytes, the last one ending at the end of the file.
+    let (n, meta) = match SafeTensors::read_metadata(bytes) {
+        Ok(found) => found,
         Err(e) => return Err(diagnose(path, bytes, &e.to_string())),
     };
-    let mut views = st.tensors();
-    views.sort_by(|a, b| a.0.cmp(&b.0));
+    let data = &bytes[8 + n..];
+    let mut infos: Vec<(String, &safetensors::tensor::TensorInfo)> =
+        meta.tensors().into_iter().collect();
+    infos.sort_by(|a, b| a.0.cmp(&b.0));
     let mut tensors = NamedTensors::new();
-    for (name, view) in views {
-        if view.dtype() != Dtype::F32 {
+    for (name, info) in infos {
+        if info.dtype != Dtype::F32 {
             return Err(CheckpointError::WrongDtype {
                 path: path.to_path_buf(),
                 tensor: name,
-                found: format!("{:?}", view.dtype()),
+                found: format!("{:?}", info.dtype),
             });
         }
         if let Err(why) = crate::nn::params::validate_name(&name) {
@@ -153,18 +157,21 @@ pub fn parse(path: &Path, bytes: &[u8]) -> Result<RawFile, CheckpointError> {
                 detail: format!("bad tensor name: {why}"),
             });
         }
-        let data: Vec<f32> = view
-            .data()
+        let (begin, end) = info.data_offsets;
+        let Some(raw) = data.get(begin..end) else {
+            return Err(diagnose(
+                path,
+                bytes,
+                "a tensor's bytes lie outside the file",
+            ));
+        };
+        let values: Vec<f32> = raw
             .chunks_exact(4)
             .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
             .collect();
-        tensors.insert(name, Tensor::from_vec(data, view.shape()));
+        tensors.insert(name, Tensor::from_vec(values, &info.shape));
     }
-    // The reader validated the header above; this second pass only hands out
-    // its `__metadata__` map.
-    let metadata = SafeTensors::read_metadata(bytes)
-        .map(|(_, m)| m.metadata().clone().unwrap_or_default())
-        .map_err(|e| diagnose(path, bytes, &e.to_string()))?;
+    let metadata = meta.metadata().clone().unwrap_or_default();
     Ok(RawFile { tensors, metadata })
 }
 
