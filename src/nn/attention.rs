@@ -18,15 +18,16 @@
 //! ```
 //!
 //! Self-attention projects q, k and v with one GEMM against the whole packed
-//! weight; cross-attention (keys and values from one memory) projects the
-//! query with the first E rows and the memory with the other 2E rows in one
-//! GEMM; [`MultiheadAttention::forward_qkv`] takes separate keys and values.
+//! weight and the attention reads them in place from that `[B, T, 3E]` result;
+//! cross-attention (keys and values from one memory) projects the query with
+//! the first E rows and the memory with the other 2E rows in one GEMM;
+//! [`MultiheadAttention::forward_qkv`] takes separate keys and values.
 
 use super::dropout::Dropout;
 use super::init;
 use super::linear::Linear;
 use super::module::{Ctx, Module, ParamVisitor};
-use crate::autograd::{attention_packed, AttentionMasks, Var};
+use crate::autograd::{attention_packed, attention_q_kv, attention_qkv, AttentionMasks, Var};
 use crate::tensor::{SeededRng, Tensor};
 
 /// Multi-head attention (self or cross), `nn.MultiheadAttention(E, H, dropout, batch_first=True)`.
@@ -85,10 +86,10 @@ impl MultiheadAttention {
         let e = self.embed();
         self.check("x", x);
         let qkv = self.project(x, 0, 3 * e);
-        let q = qkv.narrow(2, 0, e);
-        let k = qkv.narrow(2, e, e);
-        let v = qkv.narrow(2, 2 * e, e);
-        self.attend(ctx, &q, &k, &v, key_padding)
+        let (b, t) = (x.shape()[0], x.shape()[1]);
+        let (masks, p, seed) = self.attention_args(ctx, b, t, key_padding);
+        let heads = attention_qkv(&qkv, self.heads, masks, p, seed);
+        self.out_proj.forward(&heads)
     }
 
     /// Cross-attention of `query` `[B, Tq, E]` over `memory` `[B, Tk, E]`
@@ -112,9 +113,10 @@ impl MultiheadAttention {
         );
         let q = self.project(query, 0, e);
         let kv = self.project(memory, e, 2 * e);
-        let k = kv.narrow(2, 0, e);
-        let v = kv.narrow(2, e, e);
-        self.attend(ctx, &q, &k, &v, key_padding)
+        let (b, tk) = (memory.shape()[0], memory.shape()[1]);
+        let (masks, p, seed) = self.attention_args(ctx, b, tk, key_padding);
+        let heads = attention_q_kv(&q, &kv, self.heads, masks, p, seed);
+        self.out_proj.forward(&heads)
     }
 
     /// General attention with separate `key` and `value` `[B, Tk, E]`, as
@@ -141,7 +143,10 @@ impl MultiheadAttention {
         let q = self.project(query, 0, e);
         let k = self.project(key, e, e);
         let v = self.project(value, 2 * e, e);
-        self.attend(ctx, &q, &k, &v, key_padding)
+        let (b, tk) = (key.shape()[0], key.shape()[1]);
+        let (masks, p, seed) = self.attention_args(ctx, b, tk, key_padding);
+        let heads = attention_packed(&q, &k, &v, self.heads, masks, p, seed);
+        self.out_proj.forward(&heads)
     }
 
     fn check(&self, what: &str, x: &Var) {
@@ -153,9 +158,16 @@ impl MultiheadAttention {
         );
     }
 
-    fn attend(&self, ctx: &Ctx, q: &Var, k: &Var, v: &Var, key_padding: Option<&[bool]>) -> Var {
+    /// The masks, dropout probability and dropout seed of one attention call
+    /// over `tk` keys of a batch of `b`.
+    fn attention_args<'m>(
+        &self,
+        ctx: &Ctx,
+        b: usize,
+        tk: usize,
+        key_padding: Option<&'m [bool]>,
+    ) -> (AttentionMasks<'m>, f32, u64) {
         if let Some(m) = key_padding {
-            let (b, tk) = (k.shape()[0], k.shape()[1]);
             assert_eq!(
                 m.len(),
                 b * tk,
@@ -169,8 +181,7 @@ impl MultiheadAttention {
         };
         let p = self.dropout.active_p(ctx);
         let seed = if p > 0.0 { ctx.next_seed() } else { 0 };
-        let heads = attention_packed(q, k, v, self.heads, masks, p, seed);
-        self.out_proj.forward(&heads)
+        (masks, p, seed)
     }
 }
 
