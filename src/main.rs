@@ -20,6 +20,9 @@ struct Cli {
 enum Command {
     /// Report the build: version, features, threads, SIMD level detected.
     Info,
+    /// Motion data: inspect datasets, convert between BVH and InterHuman layouts.
+    #[command(subcommand)]
+    Data(hint::hint::data_cli::DataCommand),
 }
 
 fn simd_level() -> &'static str {
@@ -63,6 +66,7 @@ fn run(cli: Cli) -> Result<(), String> {
             );
             Ok(())
         }
+        Command::Data(cmd) => hint::hint::data_cli::run(cmd),
     }
 }
 

@@ -1,0 +1,455 @@
+//! Training data: clips from an InterHuman folder or a BVH-pair folder (interchangeable),
+//! deterministic splits, per-dimension normalisation statistics, a sampler of runs of
+//! consecutive windows (for scheduled-history training), InterGen's mirror and
+//! person-order augmentations, and the tensors handed to the models.
+//!
+//! Tensor layouts at the boundary (all normalised with [`NormStats`]):
+//! * `history`  `[B, N, H, D]`: each person's H history frames in its own canonical frame;
+//! * `future`   `[B, N, K, D]`: each person's K future frames in the same frame;
+//! * `partner_history` `[B, N, N, H, D]`: `[b, i, j]` = person j's history in i's frame (Eq. 6);
+//! * `relative` `[B, N, N, 9]`: `[b, i, j]` = 6D of R^{i←j} then T^{i←j} (Eq. 4), not normalised.
+//!
+//! with D = 262, H = 4, K = 16, N persons (equal within a batch).
+
+// Joint and feature indices are the natural loop variables here.
+#![allow(clippy::needless_range_loop)]
+
+use crate::hint::canonical::{scene_window, window_starts, SceneWindow, H, K};
+use crate::hint::features::{mirror_caption, mirror_positions, D};
+use crate::hint::io::bvh_pairs::PairsDescription;
+use crate::hint::io::interhuman::InterHumanFolder;
+use crate::hint::rotations::motion_rotations_6d;
+use crate::hint::skeleton::{mirror_joint, Scene, J};
+use crate::tensor::{SeededRng, Tensor};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// A dataset split.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Split {
+    /// Training clips.
+    Train,
+    /// Validation clips.
+    Val,
+    /// Test clips.
+    Test,
+}
+
+impl Split {
+    /// File stem (`train`, `val`, `test`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Split::Train => "train",
+            Split::Val => "val",
+            Split::Test => "test",
+        }
+    }
+}
+
+/// Split rule for BVH-pair folders, keyed on the trial id so a take never straddles
+/// splits: trials sorted by id, the one at sorted index i goes to test when
+/// `i % 10 == 9`, to val when `i % 10 == 8`, else to train.
+pub fn split_of_trial(sorted_index: usize) -> Split {
+    match sorted_index % 10 {
+        9 => Split::Test,
+        8 => Split::Val,
+        _ => Split::Train,
+    }
+}
+
+/// Where clips come from: the two layouts are interchangeable inputs to training.
+#[derive(Clone, Debug)]
+pub enum MotionSource {
+    /// An InterHuman-layout folder.
+    InterHuman(InterHumanFolder),
+    /// A BVH-pair folder and its description.
+    BvhPairs(PathBuf, PairsDescription),
+}
+
+impl MotionSource {
+    /// Opens `root` as InterHuman (if it has `motions_processed/`) or as a BVH-pair folder.
+    pub fn open(root: &Path) -> Result<MotionSource, String> {
+        if root.join("motions_processed").is_dir() {
+            return Ok(MotionSource::InterHuman(InterHumanFolder::open(root)?));
+        }
+        Ok(MotionSource::BvhPairs(
+            root.to_path_buf(),
+            PairsDescription::detect(root)?,
+        ))
+    }
+
+    /// Clip ids of a split.
+    pub fn split_ids(&self, split: Split) -> Result<Vec<String>, String> {
+        match self {
+            MotionSource::InterHuman(f) => f.split(split.name()),
+            MotionSource::BvhPairs(_, d) => {
+                let mut trials: Vec<&str> = d.takes.iter().map(|t| t.trial.as_str()).collect();
+                trials.sort();
+                trials.dedup();
+                Ok(d.takes
+                    .iter()
+                    .filter(|t| {
+                        let i = trials.binary_search(&t.trial.as_str()).unwrap_or(0);
+                        split_of_trial(i) == split
+                    })
+                    .map(|t| t.id.clone())
+                    .collect())
+            }
+        }
+    }
+
+    /// Every clip id.
+    pub fn all_ids(&self) -> Result<Vec<String>, String> {
+        match self {
+            MotionSource::InterHuman(f) => f.ids(),
+            MotionSource::BvhPairs(_, d) => Ok(d.takes.iter().map(|t| t.id.clone()).collect()),
+        }
+    }
+
+    /// Loads one clip.
+    pub fn load(&self, id: &str) -> Result<Scene, String> {
+        match self {
+            MotionSource::InterHuman(f) => f.load(id),
+            MotionSource::BvhPairs(root, d) => {
+                let take = d.takes.iter().find(|t| t.id == id).ok_or_else(|| {
+                    format!("{}: no take {id:?} in the description", root.display())
+                })?;
+                d.load_take(root, take)
+            }
+        }
+    }
+}
+
+/// A loaded clip with the rotation blocks of every person (from the source, or derived
+/// by [`motion_rotations_6d`] for position-only sources).
+#[derive(Clone, Debug)]
+pub struct Clip {
+    /// The scene.
+    pub scene: Scene,
+    /// `rotations[i][t]`: person i's 126-wide rotation block at frame t.
+    pub rotations: Vec<Vec<[f32; 126]>>,
+}
+
+impl Clip {
+    /// Wraps a scene, deriving missing rotations.
+    pub fn new(scene: Scene) -> Clip {
+        let rotations = scene
+            .persons
+            .iter()
+            .map(|p| {
+                p.rotations
+                    .clone()
+                    .unwrap_or_else(|| motion_rotations_6d(&p.positions))
+            })
+            .collect();
+        Clip { scene, rotations }
+    }
+
+    /// Consecutive window starts of this clip.
+    pub fn window_starts(&self) -> Vec<usize> {
+        window_starts(self.scene.frames())
+    }
+
+    /// The window at `start`.
+    pub fn window(&self, start: usize) -> SceneWindow {
+        scene_window(&self.scene, &self.rotations, start)
+    }
+
+    /// InterGen's mirror ("swap") augmentation: x negated, left/right exchanged in
+    /// positions, rotations (6D components 1, 2, 4 negated) and captions.
+    pub fn mirrored(&self) -> Clip {
+        let mut scene = self.scene.clone();
+        for p in scene.persons.iter_mut() {
+            p.positions = mirror_positions(&p.positions);
+            p.rotations = None;
+        }
+        scene.captions = scene.captions.iter().map(|c| mirror_caption(c)).collect();
+        scene.id = format!("M{}", scene.id);
+        let rotations = self
+            .rotations
+            .iter()
+            .map(|r| mirror_rotation_blocks(r))
+            .collect();
+        Clip { scene, rotations }
+    }
+
+    /// The clip with its persons in `order` (InterGen's person swap for N = 2).
+    pub fn reordered(&self, order: &[usize]) -> Clip {
+        let mut scene = self.scene.clone();
+        scene.persons = order
+            .iter()
+            .map(|&i| self.scene.persons[i].clone())
+            .collect();
+        Clip {
+            scene,
+            rotations: order.iter().map(|&i| self.rotations[i].clone()).collect(),
+        }
+    }
+}
+
+/// Mirrors rotation blocks by InterGen's 6D rule (see [`crate::hint::features::mirror_features`]).
+pub fn mirror_rotation_blocks(blocks: &[[f32; 126]]) -> Vec<[f32; 126]> {
+    blocks
+        .iter()
+        .map(|b| {
+            let mut o = [0.0f32; 126];
+            for j in 1..J {
+                let m = mirror_joint(j);
+                for k in 0..6 {
+                    let s = if matches!(k, 1 | 2 | 4) { -1.0 } else { 1.0 };
+                    o[(m - 1) * 6 + k] = s * b[(j - 1) * 6 + k];
+                }
+            }
+            o
+        })
+        .collect()
+}
+
+/// Per-dimension mean and standard deviation of the 262-d canonical window features
+/// (shared by all persons, left/right symmetric because mirrored copies are included).
+/// Saved with the models (JSON).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct NormStats {
+    /// `[262]` means.
+    pub mean: Vec<f32>,
+    /// `[262]` standard deviations; dimensions that never vary (std < 1e-4) get 1.
+    pub std: Vec<f32>,
+}
+
+impl NormStats {
+    /// Statistics over every feature frame of every window of every person of `clips`
+    /// and of their mirrored copies, accumulated in f64.
+    pub fn compute(clips: &[Clip]) -> NormStats {
+        let mut sum = vec![0.0f64; D];
+        let mut sq = vec![0.0f64; D];
+        let mut n = 0usize;
+        for c in clips {
+            for clip in [c.clone(), c.mirrored()] {
+                for s in clip.window_starts() {
+                    for p in clip.window(s).persons {
+                        for row in p.features.chunks_exact(D) {
+                            for (k, &v) in row.iter().enumerate() {
+                                sum[k] += v as f64;
+                                sq[k] += (v as f64) * (v as f64);
+                            }
+                            n += 1;
+                        }
+                    }
+                }
+            }
+        }
+        let n = n.max(1) as f64;
+        let mean: Vec<f32> = sum.iter().map(|s| (s / n) as f32).collect();
+        let std = sum
+            .iter()
+            .zip(&sq)
+            .map(|(s, q)| {
+                let m = s / n;
+                let v = ((q / n) - m * m).max(0.0).sqrt() as f32;
+                if v < 1e-4 {
+                    1.0
+                } else {
+                    v
+                }
+            })
+            .collect();
+        NormStats { mean, std }
+    }
+
+    /// `(x − mean) / std` over rows of width 262.
+    pub fn normalize(&self, x: &mut [f32]) {
+        for row in x.chunks_exact_mut(D) {
+            for k in 0..D {
+                row[k] = (row[k] - self.mean[k]) / self.std[k];
+            }
+        }
+    }
+
+    /// `x · std + mean` over rows of width 262.
+    pub fn denormalize(&self, x: &mut [f32]) {
+        for row in x.chunks_exact_mut(D) {
+            for k in 0..D {
+                row[k] = row[k] * self.std[k] + self.mean[k];
+            }
+        }
+    }
+
+    /// Writes the statistics as JSON (temporary file, then rename).
+    pub fn save(&self, path: &Path) -> Result<(), String> {
+        let text = serde_json::to_string(self).map_err(|e| format!("{}: {e}", path.display()))?;
+        crate::hint::io::write_atomic(path, text.as_bytes())
+    }
+
+    /// Reads statistics written by [`NormStats::save`], checking their width.
+    pub fn load(path: &Path) -> Result<NormStats, String> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| format!("{}: cannot read: {e}", path.display()))?;
+        let s: NormStats = serde_json::from_str(&text)
+            .map_err(|e| format!("{}: not normalisation statistics: {e}", path.display()))?;
+        if s.mean.len() != D
+            || s.std.len() != D
+            || s.std.iter().any(|v| !(v.is_finite() && *v > 0.0))
+        {
+            return Err(format!(
+                "{}: statistics must hold 262 means and 262 positive stds",
+                path.display()
+            ));
+        }
+        Ok(s)
+    }
+}
+
+/// Normalised tensors of a batch of windows (layouts in the module docs).
+#[derive(Clone, Debug)]
+pub struct WindowBatch {
+    /// `[B, N, H, D]`.
+    pub history: Tensor,
+    /// `[B, N, K, D]`.
+    pub future: Tensor,
+    /// `[B, N, N, H, D]`.
+    pub partner_history: Tensor,
+    /// `[B, N, N, 9]`.
+    pub relative: Tensor,
+    /// One caption per batch element.
+    pub captions: Vec<String>,
+}
+
+/// Stacks windows (all with N persons) into normalised tensors.
+pub fn batch(windows: &[(SceneWindow, String)], stats: &NormStats) -> WindowBatch {
+    let b = windows.len();
+    let n = windows.first().map_or(2, |w| w.0.persons.len());
+    let (mut hist, mut fut, mut part, mut rel) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for (w, _) in windows {
+        assert_eq!(
+            w.persons.len(),
+            n,
+            "dataset::batch: windows with {} and {n} persons",
+            w.persons.len()
+        );
+        for i in 0..n {
+            hist.extend_from_slice(w.persons[i].history());
+            fut.extend_from_slice(w.persons[i].future());
+            for j in 0..n {
+                part.extend_from_slice(&w.partner_history[i][j]);
+                rel.extend_from_slice(&w.relative[i][j].to_condition());
+            }
+        }
+    }
+    for x in [&mut hist, &mut fut, &mut part] {
+        stats.normalize(x);
+    }
+    WindowBatch {
+        history: Tensor::from_vec(hist, &[b, n, H, D]),
+        future: Tensor::from_vec(fut, &[b, n, K, D]),
+        partner_history: Tensor::from_vec(part, &[b, n, n, H, D]),
+        relative: Tensor::from_vec(rel, &[b, n, n, 9]),
+        captions: windows.iter().map(|w| w.1.clone()).collect(),
+    }
+}
+
+/// Samples runs of `run_len` consecutive windows (window w + 1 starts K frames after
+/// window w, so its history is the end of window w), for scheduled-history training.
+/// Each run picks a clip (uniformly over runs that fit), an offset, the mirror
+/// augmentation with probability 1/2 and a random person order, all from a seed.
+pub struct WindowSampler {
+    clips: Vec<Clip>,
+    run_len: usize,
+    augment: bool,
+    rng: SeededRng,
+    /// `(clip, first window index)` of every run that fits.
+    runs: Vec<(usize, usize)>,
+}
+
+impl WindowSampler {
+    /// A sampler over `clips` (train mode augments when `augment`).
+    pub fn new(
+        clips: Vec<Clip>,
+        run_len: usize,
+        augment: bool,
+        seed: u64,
+    ) -> Result<WindowSampler, String> {
+        let run_len = run_len.max(1);
+        let runs: Vec<(usize, usize)> = clips
+            .iter()
+            .enumerate()
+            .flat_map(|(c, clip)| {
+                let w = clip.window_starts().len();
+                (0..(w + 1).saturating_sub(run_len)).map(move |s| (c, s))
+            })
+            .collect();
+        if runs.is_empty() {
+            return Err(format!(
+                "no clip is long enough for {run_len} consecutive windows ({} frames each)",
+                H + K * run_len + 1
+            ));
+        }
+        Ok(WindowSampler {
+            clips,
+            run_len,
+            augment,
+            rng: SeededRng::new(seed),
+            runs,
+        })
+    }
+
+    /// Number of distinct runs.
+    pub fn len(&self) -> usize {
+        self.runs.len()
+    }
+
+    /// Whether there is no run (never true for a constructed sampler).
+    pub fn is_empty(&self) -> bool {
+        self.runs.is_empty()
+    }
+
+    /// The next run: `run_len` consecutive windows of one (augmented) clip and a caption.
+    pub fn next_run(&mut self) -> (Vec<SceneWindow>, String) {
+        let (c, w0) = self.runs[self.rng.below(self.runs.len())];
+        let mut clip = self.clips[c].clone();
+        if self.augment {
+            if self.rng.below(2) == 1 {
+                clip = clip.mirrored();
+            }
+            let mut order: Vec<usize> = (0..clip.scene.persons.len()).collect();
+            self.rng.shuffle(&mut order);
+            clip = clip.reordered(&order);
+        }
+        let caption = if clip.scene.captions.is_empty() {
+            String::new()
+        } else {
+            clip.scene.captions[self.rng.below(clip.scene.captions.len())].clone()
+        };
+        let starts = clip.window_starts();
+        let windows = (0..self.run_len)
+            .map(|k| clip.window(starts[w0 + k]))
+            .collect();
+        (windows, caption)
+    }
+
+    /// A batch of `b` runs as `run_len` batches (step k of every run in batch k).
+    pub fn next_batches(&mut self, b: usize, stats: &NormStats) -> Vec<WindowBatch> {
+        let runs: Vec<(Vec<SceneWindow>, String)> = (0..b).map(|_| self.next_run()).collect();
+        (0..self.run_len)
+            .map(|k| {
+                let ws: Vec<(SceneWindow, String)> = runs
+                    .iter()
+                    .map(|(w, c)| (w[k].clone(), c.clone()))
+                    .collect();
+                batch(&ws, stats)
+            })
+            .collect()
+    }
+}
+
+/// Loads the clips of a split, skipping clips too short for one window.
+pub fn load_split(source: &MotionSource, split: Split) -> Result<Vec<Clip>, String> {
+    let ids = source.split_ids(split)?;
+    let mut out = Vec::new();
+    for id in ids {
+        let scene = source.load(&id)?;
+        if scene.frames() > H + K {
+            out.push(Clip::new(scene));
+        }
+    }
+    Ok(out)
+}
