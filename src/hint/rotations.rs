@@ -83,6 +83,12 @@ impl RestSkeleton {
     /// Solves the local rotations of `pose`: returns the root position and, per joint,
     /// the rotation written in a BVH (`[0]` = root global, others parent-relative).
     pub fn solve(&self, pose: &Pose) -> (Vec3, [Quat; J]) {
+        let (root, local, _) = self.solve_global(pose);
+        (root, local)
+    }
+
+    /// Like [`RestSkeleton::solve`], also returning the global rotations.
+    pub fn solve_global(&self, pose: &Pose) -> (Vec3, [Quat; J], [Quat; J]) {
         let mut global = [Quat::IDENTITY; J];
         let mut local = [Quat::IDENTITY; J];
         for j in 0..J {
@@ -105,7 +111,30 @@ impl RestSkeleton {
             global[j] = g.normalize();
             local[j] = (parent_g.inverse() * global[j]).normalize();
         }
-        (pose[0], local)
+        (pose[0], local, global)
+    }
+
+    /// Joints whose offset from their parent is fixed by the triad frames rather than by
+    /// a swing: the hips and spine1 (under the pelvis) and the neck and collars (under
+    /// spine3). When the source's hips or collars are not rigid in those frames (CMU's
+    /// LHipJoint and LeftShoulder rotate), these offsets drift; [`RestSkeleton::residuals`]
+    /// gives the drift so a BVH writer can carry it in position channels.
+    pub fn is_triad_child(j: usize) -> bool {
+        j > 0 && TRIADS.iter().any(|t| t.0 == PARENTS[j] as usize)
+    }
+
+    /// Per joint: observed offset from the parent, in the parent's global frame, minus
+    /// the rest offset (nonzero only for [`RestSkeleton::is_triad_child`] joints of a
+    /// non-rigid source). `global` comes from [`RestSkeleton::solve_global`].
+    pub fn residuals(&self, pose: &Pose, global: &[Quat; J]) -> [Vec3; J] {
+        let mut out = [Vec3::ZERO; J];
+        for j in 1..J {
+            if Self::is_triad_child(j) {
+                let p = PARENTS[j] as usize;
+                out[j] = global[p].inverse() * (pose[j] - pose[p]) - self.offsets[j];
+            }
+        }
+        out
     }
 
     /// Forward kinematics: positions from the root position and BVH-style rotations.

@@ -496,12 +496,18 @@ pub struct WriteJoint {
     pub offset: Vec3,
     /// End Site offset for a leaf joint.
     pub end_site: Option<Vec3>,
+    /// Whether the joint carries position channels (always true for the root).
+    pub translates: bool,
 }
 
+/// One frame to write: per joint a translation (used where the joint translates; the
+/// root's is its world position, others' are added to their OFFSET) and a local rotation.
+pub type WriteFrame = (Vec<Vec3>, Vec<Quat>);
+
 /// Formats a BVH with channels `Xposition Yposition Zposition Zrotation Xrotation
-/// Yrotation` on the root and `Zrotation Xrotation Yrotation` on every other joint.
-/// `frames[t]` holds the root position and one local rotation per joint.
-pub fn format_bvh(joints: &[WriteJoint], frames: &[(Vec3, Vec<Quat>)], fps: f32) -> String {
+/// Yrotation` on translating joints (the root at least) and `Zrotation Xrotation
+/// Yrotation` on every other joint.
+pub fn format_bvh(joints: &[WriteJoint], frames: &[WriteFrame], fps: f32) -> String {
     use std::fmt::Write;
     let mut s = String::from("HIERARCHY\n");
     // Depth-first order by explicit stack so nesting matches the parent links.
@@ -512,7 +518,7 @@ pub fn format_bvh(joints: &[WriteJoint], frames: &[(Vec3, Vec<Quat>)], fps: f32)
         let _ = writeln!(s, "{ind}{kw} {}\n{ind}{{", jt.name);
         let o = jt.offset;
         let _ = writeln!(s, "{ind}\tOFFSET {:.6} {:.6} {:.6}", o.x, o.y, o.z);
-        if jt.parent.is_none() {
+        if jt.translates || jt.parent.is_none() {
             let _ = writeln!(
                 s,
                 "{ind}\tCHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation"
@@ -550,11 +556,17 @@ pub fn format_bvh(joints: &[WriteJoint], frames: &[(Vec3, Vec<Quat>)], fps: f32)
             .collect();
         stack.extend(kids.into_iter().rev());
     }
-    for (root, rots) in frames {
-        let _ = write!(s, "{:.6} {:.6} {:.6}", root.x, root.y, root.z);
-        for &j in &order {
+    for (trans, rots) in frames {
+        for (k, &j) in order.iter().enumerate() {
+            let sep = if k == 0 { "" } else { " " };
+            if joints[j].translates || joints[j].parent.is_none() {
+                let t = trans[j];
+                let _ = write!(s, "{sep}{:.6} {:.6} {:.6} ", t.x, t.y, t.z);
+            } else {
+                s.push_str(sep);
+            }
             let (z, x, y) = euler_zxy_degrees(rots[j]);
-            let _ = write!(s, " {z:.6} {x:.6} {y:.6}");
+            let _ = write!(s, "{z:.6} {x:.6} {y:.6}");
         }
         s.push('\n');
     }

@@ -1,13 +1,16 @@
 //! Writing 22-joint motions as BVH (re-imports through [`crate::hint::retarget::smpl_mapping`]
 //! and opens in Blender). Rotations come from the IK of [`crate::hint::rotations`]; the rest
-//! skeleton is measured on frame 0, so for a rigid skeleton the written file reproduces the
-//! joint positions exactly (to the 6 decimals of the text format).
+//! skeleton is measured on frame 0. The six joints placed by the pelvis and spine3 frames
+//! (hips, spine1, neck, collars) also carry position channels holding their drift from the
+//! rest offset (zero for rigid sources such as SMPL or the Daz salsa skeleton; up to a few
+//! centimetres for CMU, whose hip and collar joints rotate), so the written file reproduces
+//! every joint position to the 6 decimals of the text format.
 
-use crate::hint::io::bvh::{format_bvh, WriteJoint};
+use crate::hint::io::bvh::{format_bvh, WriteFrame, WriteJoint};
 use crate::hint::io::write_atomic;
 use crate::hint::rotations::RestSkeleton;
 use crate::hint::skeleton::{children, Pose, J, JOINT_NAMES, PARENTS};
-use glam::{Quat, Vec3};
+use glam::Vec3;
 use std::path::Path;
 
 /// The BVH text of a 22-joint motion (metres, Y-up) at `fps`.
@@ -20,11 +23,13 @@ pub fn smpl_bvh_string(positions: &[Pose], fps: f32) -> String {
         );
     };
     let rest = RestSkeleton::from_pose(first);
-    let frames: Vec<(Vec3, Vec<Quat>)> = positions
+    let frames: Vec<WriteFrame> = positions
         .iter()
         .map(|p| {
-            let (root, local) = rest.solve(p);
-            (root, local.to_vec())
+            let (root, local, global) = rest.solve_global(p);
+            let mut trans = rest.residuals(p, &global).to_vec();
+            trans[0] = root;
+            (trans, local.to_vec())
         })
         .collect();
     format_bvh(&joints(&rest), &frames, fps)
@@ -37,6 +42,7 @@ fn joints(rest: &RestSkeleton) -> Vec<WriteJoint> {
             parent: (j > 0).then(|| PARENTS[j] as usize),
             offset: rest.offsets[j],
             // Leaves get a short End Site along their bone so viewers draw them.
+            translates: RestSkeleton::is_triad_child(j),
             end_site: children(j)
                 .is_empty()
                 .then(|| rest.offsets[j].normalize_or_zero() * 0.05),

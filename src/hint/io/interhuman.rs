@@ -18,7 +18,7 @@
 #![allow(clippy::needless_range_loop)]
 
 use crate::hint::features::{yup_to_zup, zup_to_yup};
-use crate::hint::io::npy::{read_npy, write_npy_f32};
+use crate::hint::io::npy::{read_npy, write_npy_f32, NpyArray};
 use crate::hint::io::write_atomic;
 use crate::hint::skeleton::{PersonMotion, Pose, Scene, J};
 use glam::Vec3;
@@ -156,8 +156,11 @@ fn read_lines(path: &Path) -> Result<Vec<String>, String> {
 
 /// Reads one person's `[T, W]` motion file.
 pub fn read_person(path: &Path) -> Result<PersonMotion, String> {
-    let a = read_npy(path)?;
-    let what = path.display();
+    person_from_array(&read_npy(path)?, &path.display().to_string())
+}
+
+/// Interprets a decoded `[T, W]` array as one person's motion (`what` names the source).
+pub fn person_from_array(a: &NpyArray, what: &str) -> Result<PersonMotion, String> {
     if a.shape.len() != 2 {
         return Err(format!(
             "{what}: expected a [T, W] array, found shape {:?}",
