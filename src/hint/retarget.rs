@@ -352,7 +352,15 @@ pub fn convert_bvh(
         ));
     }
     let duration = (frames - 1 - start) as f64 / src_fps as f64;
-    let out_n = (duration * conv.target_fps as f64 + 1e-6).floor() as usize + 1;
+    let out_f = (duration * conv.target_fps as f64 + 1e-6).floor();
+    // A frame time far from the header's (e.g. 1e30 s) would ask for absurd lengths.
+    if !(out_f.is_finite() && out_f < 1e7) {
+        return Err(format!(
+            "{what}: resampling {frames} frames from {src_fps} fps to {} fps would give {out_f} frames",
+            conv.target_fps
+        ));
+    }
+    let out_n = out_f as usize + 1;
     let step = src_fps as f64 / conv.target_fps as f64;
     let mut positions = Vec::with_capacity(out_n.min(1 << 20));
     for k in 0..out_n {
@@ -361,6 +369,11 @@ pub fn convert_bvh(
         let mut pose = mapping.apply(bvh, &fk);
         for p in pose.iter_mut() {
             *p *= scale;
+        }
+        if pose.iter().any(|v| !v.is_finite()) {
+            return Err(format!(
+                "{what}: source frame {f:.1} gives non-finite joint positions (offsets or angles too large)"
+            ));
         }
         positions.push(pose);
     }
