@@ -214,3 +214,39 @@ fn persons_with_different_frame_counts_are_rejected() {
         "{e}"
     );
 }
+
+#[test]
+fn real_positions_to_6d_rotations_to_fk_round_trip() {
+    use hint::hint::rotations::{fk_from_6d, rotations_6d, RestSkeleton};
+    let Some(root) = common::real_data("") else {
+        return;
+    };
+    for (file, fps, tol) in [
+        ("cmu-salsa/61/61_10_scaled.bvh", Some(60.0), 1e-4f32),
+        ("cmu-interaction/22/22_07.bvh", None, 0.05),
+    ] {
+        let path = root.join(file);
+        let bvh = Bvh::read(&path).unwrap();
+        let conv = BvhConversion {
+            fps_override: fps,
+            ..BvhConversion::default()
+        };
+        let (start, _) = kept_range(&bvh, &conv, file).unwrap();
+        let m = convert_bvh(&bvh, &conv, start, file).unwrap();
+        let rest = RestSkeleton::from_pose(&m.positions[0]);
+        let mut worst = 0.0f32;
+        for p in &m.positions {
+            let (root_pos, local) = rest.solve(p);
+            let block = rotations_6d(&rest, p);
+            let back = fk_from_6d(&rest, root_pos, local[0], &block);
+            for j in 0..J {
+                worst = worst.max((back[j] - p[j]).length());
+            }
+        }
+        // Salsa's Daz skeleton is rigid in the pelvis and spine3 frames: exact. CMU's hip
+        // and collar joints rotate, so rotations alone miss that drift (the BVH writer
+        // carries it in position channels).
+        println!("{file}: positions → 6D rotations → FK max joint error {worst:.2e} m");
+        assert!(worst < tol, "{file}: {worst}");
+    }
+}

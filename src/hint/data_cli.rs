@@ -141,13 +141,40 @@ fn print_figures(f: &Figures) {
     );
 }
 
+/// The conversion for a lone BVH: the one of the dataset description (two folders up,
+/// as in `cmu-salsa/60/60_01_scaled.bvh`) that lists this file, else the family's default.
+fn conversion_for_file(path: &Path, family: &str) -> (BvhConversion, String) {
+    for up in [path.parent(), path.parent().and_then(Path::parent)]
+        .into_iter()
+        .flatten()
+    {
+        if let Ok(d) = crate::hint::io::bvh_pairs::PairsDescription::detect(up) {
+            let listed = d
+                .takes
+                .iter()
+                .flat_map(|t| t.files.iter())
+                .any(|f| up.join(f) == path);
+            if listed {
+                return (d.conversion, format!("description of {}", d.name));
+            }
+        }
+    }
+    (
+        BvhConversion::for_family(family),
+        "header frame rate".into(),
+    )
+}
+
 fn inspect(path: &Path) -> Result<(), String> {
+    if !path.exists() {
+        return Err(format!("{}: no such file or folder", path.display()));
+    }
     let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("");
     if path.is_file() && ext.eq_ignore_ascii_case("bvh") {
         let bvh = Bvh::read(path)?;
         let what = path.display().to_string();
-        let conv = BvhConversion::default();
         let mapping = JointMapping::detect(&bvh, None, &what)?;
+        let (conv, source) = conversion_for_file(path, mapping.family);
         let scale = metres_per_unit(&bvh, &mapping, conv.units, &what)?;
         let (start, kept) = kept_range(&bvh, &conv, &what)?;
         println!("file: {what}");
@@ -162,13 +189,18 @@ fn inspect(path: &Path) -> Result<(), String> {
             bvh.frames(),
             1.0 / bvh.frame_time
         );
-        println!("units: {scale:.6} m per file unit (rest pelvis 0.93 m above lowest joint)");
+        let rule = match conv.units {
+            crate::hint::retarget::Units::Auto => "derived: rest pelvis 0.93 m above lowest joint",
+            crate::hint::retarget::Units::MetresPerUnit(_) => "fixed by the conversion",
+        };
+        println!("units: {scale:.6} m per file unit ({rule})");
         let mut m = convert_bvh(&bvh, &conv, start, &what)?;
         crate::hint::retarget::floor_person(&mut m);
         println!(
-            "resampled: {} frames at {} fps (header frame rate)",
+            "resampled: {} frames at {} fps from {} fps ({source})",
             m.frames(),
-            conv.target_fps
+            conv.target_fps,
+            conv.fps_override.unwrap_or(1.0 / bvh.frame_time)
         );
         print_figures(&figures(&[&m], conv.target_fps));
         return Ok(());
@@ -244,6 +276,9 @@ fn inspect(path: &Path) -> Result<(), String> {
 }
 
 fn convert(input: &Path, output: &Path, to: Option<&str>) -> Result<(), String> {
+    if !input.exists() {
+        return Err(format!("{}: no such file or folder", input.display()));
+    }
     let ext = input.extension().and_then(|e| e.to_str()).unwrap_or("");
     if input.is_file() && ext.eq_ignore_ascii_case("npy") {
         let m = read_person(input)?;

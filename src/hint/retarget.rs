@@ -12,8 +12,12 @@
 //!    ([`JointMapping`]): a joint, a joint's End Site, or the midpoint of two joints.
 //! 5. Units: metres = file units × `metres_per_unit`; in `Auto` mode the scale is
 //!    derived from the skeleton: **the rest pose (all channels zero) has its pelvis
-//!    0.93 m above its lowest mapped joint**. For CMU's skeletons this reproduces CMU's
-//!    documented unit (1/0.45 inch = 0.056444 m) to within 0.1 %.
+//!    0.93 m above its lowest mapped joint**. Measured on ../shared/data: CMU subject 18
+//!    gets 0.056461 m/unit, within 0.03 % of CMU's documented unit (1/0.45 inch =
+//!    0.056444 m); subjects 19, 22 and 23 get 3–4 % less (the rule gives every actor the
+//!    same rest pelvis height, so it removes body-size differences); the salsa skeleton
+//!    gets 1.4345 m/unit. A description that wants true body sizes sets
+//!    `Units::MetresPerUnit(0.056444)` for CMU instead.
 
 use crate::hint::io::bvh::{Bvh, FkFrame};
 use crate::hint::skeleton::{PersonMotion, Pose, J, JOINT_NAMES};
@@ -253,6 +257,27 @@ impl Default for BvhConversion {
             trim_stuck_channels: true,
             units: Units::Auto,
             target_fps: 30.0,
+        }
+    }
+}
+
+impl BvhConversion {
+    /// The conversion a lone file of `family` gets when no dataset description covers it:
+    /// the defaults, except hint's own `smpl22` files, which are in metres with no T-pose.
+    pub fn for_family(family: &str) -> BvhConversion {
+        if family == "smpl22" {
+            BvhConversion {
+                family: Some(family.into()),
+                drop_first_frame: false,
+                trim_stuck_channels: false,
+                units: Units::MetresPerUnit(1.0),
+                ..BvhConversion::default()
+            }
+        } else {
+            BvhConversion {
+                family: Some(family.into()),
+                ..BvhConversion::default()
+            }
         }
     }
 }
