@@ -250,3 +250,38 @@ fn real_positions_to_6d_rotations_to_fk_round_trip() {
         assert!(worst < tol, "{file}: {worst}");
     }
 }
+
+#[test]
+fn non_integer_resampling_slerps_and_keeps_bones_rigid() {
+    // 30 fps written, read as 45 fps source resampled to 30 fps: ratio 1.5, so every
+    // other output frame falls halfway between two source frames.
+    let poses = common::synthetic_motion(61, 0.7);
+    let b = Bvh::parse(&smpl_bvh_string(&poses, 30.0), "r.bvh").unwrap();
+    let conv = BvhConversion {
+        fps_override: Some(45.0),
+        ..reread_conversion()
+    };
+    let m = convert_bvh(&b, &conv, 0, "r.bvh").unwrap();
+    assert_eq!(m.frames(), 60 * 2 / 3 + 1);
+    let b0 = bone_lengths(&poses[0]);
+    for (k, p) in m.positions.iter().enumerate() {
+        let bl = bone_lengths(p);
+        for i in 0..J - 1 {
+            assert!(
+                (bl[i] - b0[i]).abs() < 1e-4,
+                "frame {k} bone {i}: {} vs {}",
+                bl[i],
+                b0[i]
+            );
+        }
+        if k % 2 == 0 {
+            assert!(
+                max_error(&[*p], &[poses[k * 3 / 2]]) < 1e-4,
+                "frame {k} is a source frame"
+            );
+        } else {
+            let mid = poses[k * 3 / 2][0].lerp(poses[k * 3 / 2 + 1][0], 0.5);
+            assert!((p[0] - mid).length() < 1e-4, "root interpolates linearly");
+        }
+    }
+}
