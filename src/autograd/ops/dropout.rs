@@ -24,6 +24,18 @@ pub fn fill_keep_mask(out: &mut [u8], start: usize, p: f32, seed: u64) {
     let threshold = (p as f64 * 65536.0).round() as u32;
     let mut e = start;
     let mut i = 0;
+    // Whole hashes first once aligned: four flags per hash, no per-lane bookkeeping.
+    if e.is_multiple_of(4) {
+        let whole = out.len() / 4 * 4;
+        for (j, quad) in out[..whole].chunks_exact_mut(4).enumerate() {
+            let bits = rng.bits((e / 4 + j) as u64);
+            for (l, m) in quad.iter_mut().enumerate() {
+                *m = (((bits >> (16 * l)) & 0xFFFF) as u32 >= threshold) as u8;
+            }
+        }
+        e += whole;
+        i += whole;
+    }
     while i < out.len() {
         let bits = rng.bits((e / 4) as u64);
         let lanes = (4 - e % 4).min(out.len() - i);
@@ -55,6 +67,14 @@ pub(crate) fn apply(x: &mut [f32], mask: &[u8], scale: f32) {
     }
 }
 
+/// [`apply`] over a whole tensor, in parallel when large.
+fn apply_par(x: &mut [f32], mask: &[u8], scale: f32) {
+    super::par_chunks(x, |off, c| {
+        let n = c.len();
+        apply(c, &mask[off..off + n], scale)
+    });
+}
+
 impl Var {
     /// Dropout with probability `p` and stream `seed` (use a fresh seed per call and step).
     pub fn dropout(&self, p: f32, seed: u64) -> Var {
@@ -64,9 +84,9 @@ impl Var {
         let mask = dropout_mask(self.numel(), p, seed);
         let scale = 1.0 / (1.0 - p);
         let mut y: Tensor = (*self.value()).clone();
-        apply(y.data_mut(), &mask, scale);
+        apply_par(y.data_mut(), &mask, scale);
         Var::from_op(y, &[self], move |mut g| {
-            apply(g.data_mut(), &mask, scale);
+            apply_par(g.data_mut(), &mask, scale);
             vec![Some(g)]
         })
     }
