@@ -39,11 +39,44 @@ pub fn yup_to_zup(v: Vec3) -> Vec3 {
     Vec3::new(v.x, -v.z, v.y)
 }
 
-/// InterGen's `between(v0, v1)`: `normalize([|v0||v1| + v0·v1, v0 × v1])` as a glam quaternion.
+/// InterGen's `between(v0, v1)`: `normalize([|v0||v1| + v0·v1, v0 × v1])` as a glam
+/// quaternion. For opposite vectors that formula is 0/0; we return the half turn about
+/// an axis perpendicular to `v0` (about Y for horizontal vectors), where InterGen gives NaN.
 pub fn qbetween(v0: Vec3, v1: Vec3) -> Quat {
     let c = v0.cross(v1);
     let w = (v0.length_squared() * v1.length_squared()).sqrt() + v0.dot(v1);
-    Quat::from_xyzw(c.x, c.y, c.z, w).normalize()
+    let q = Quat::from_xyzw(c.x, c.y, c.z, w);
+    if q.length_squared() < 1e-12 * (v0.length_squared() * v1.length_squared()).max(1e-30) {
+        // The part of Y perpendicular to v0 (Y itself for horizontal v0).
+        let n = v0.normalize_or_zero();
+        let axis = (Vec3::Y - n * n.y).normalize_or_zero();
+        let axis = if axis == Vec3::ZERO {
+            n.any_orthonormal_vector()
+        } else {
+            axis
+        };
+        return Quat::from_axis_angle(axis, std::f32::consts::PI);
+    }
+    q.normalize()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn qbetween_handles_opposite_vectors() {
+        for v in [Vec3::NEG_Z, Vec3::new(0.6, 0.0, -0.8), Vec3::X] {
+            let q = qbetween(v, -v);
+            assert!(q.is_finite());
+            assert!((q * v + v).length() < 1e-5, "{v:?}");
+        }
+        let q = qbetween(Vec3::NEG_Z, Vec3::Z);
+        assert!(
+            (q * Vec3::Y - Vec3::Y).length() < 1e-6,
+            "a yaw for horizontal vectors"
+        );
+    }
 }
 
 /// Facing direction of a pose: `normalize(up × normalize(r_hip − l_hip))`, horizontal.
