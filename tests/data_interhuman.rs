@@ -243,6 +243,7 @@ fn bvh_pair_folder_and_its_interhuman_conversion_are_interchangeable() {
         input: src.clone(),
         output: out.clone(),
         to: None,
+        describe: None,
     })
     .unwrap();
     let a = MotionSource::open(&src).unwrap();
@@ -262,6 +263,7 @@ fn real_cmu_interaction_converts_to_an_equivalent_interhuman_folder() {
         input: src.clone(),
         output: out.clone(),
         to: None,
+        describe: None,
     })
     .unwrap();
     let n = assert_same_windows(

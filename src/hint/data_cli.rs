@@ -22,6 +22,13 @@ pub enum DataCommand {
     Inspect {
         /// A .bvh file, an .npy motion file, or a dataset folder.
         path: PathBuf,
+        /// Dataset description (JSON) for a BVH-pair folder; default: the folder's
+        /// hint-dataset.json or the built-in CMU layouts.
+        #[arg(long)]
+        describe: Option<PathBuf>,
+        /// Print the dataset description in use (JSON) and stop.
+        #[arg(long)]
+        print_description: bool,
     },
     /// Convert a BVH-pair folder into an InterHuman-layout folder, or an InterHuman
     /// folder (or one .npy motion) into 22-joint BVH files.
@@ -33,14 +40,26 @@ pub enum DataCommand {
         /// Output format: `interhuman` (default for BVH-pair input) or `bvh`.
         #[arg(long)]
         to: Option<String>,
+        /// Dataset description (JSON) for a BVH-pair input folder.
+        #[arg(long)]
+        describe: Option<PathBuf>,
     },
 }
 
 /// Runs a `hint data` subcommand.
 pub fn run(cmd: DataCommand) -> Result<(), String> {
     match cmd {
-        DataCommand::Inspect { path } => inspect(&path),
-        DataCommand::Convert { input, output, to } => convert(&input, &output, to.as_deref()),
+        DataCommand::Inspect {
+            path,
+            describe,
+            print_description,
+        } => inspect(&path, describe.as_deref(), print_description),
+        DataCommand::Convert {
+            input,
+            output,
+            to,
+            describe,
+        } => convert(&input, &output, to.as_deref(), describe.as_deref()),
     }
 }
 
@@ -165,7 +184,14 @@ fn conversion_for_file(path: &Path, family: &str) -> (BvhConversion, String) {
     )
 }
 
-fn inspect(path: &Path) -> Result<(), String> {
+fn open_source(path: &Path, describe: Option<&Path>) -> Result<MotionSource, String> {
+    match describe {
+        Some(d) => MotionSource::open_described(path, d),
+        None => MotionSource::open(path),
+    }
+}
+
+fn inspect(path: &Path, describe: Option<&Path>, print_description: bool) -> Result<(), String> {
     if !path.exists() {
         return Err(format!("{}: no such file or folder", path.display()));
     }
@@ -211,7 +237,22 @@ fn inspect(path: &Path) -> Result<(), String> {
         print_figures(&figures(&[&m], 30.0));
         return Ok(());
     }
-    let source = MotionSource::open(path)?;
+    let source = open_source(path, describe)?;
+    if print_description {
+        match &source {
+            MotionSource::BvhPairs(_, d) => {
+                let text = serde_json::to_string_pretty(d).map_err(|e| e.to_string())?;
+                println!("{text}");
+                return Ok(());
+            }
+            MotionSource::InterHuman(_) => {
+                return Err(format!(
+                    "{}: an InterHuman folder has no BVH description",
+                    path.display()
+                ))
+            }
+        }
+    }
     let (name, fps_note) = match &source {
         MotionSource::InterHuman(_) => ("InterHuman folder".to_string(), "30 fps".to_string()),
         MotionSource::BvhPairs(_, d) => (
@@ -275,7 +316,12 @@ fn inspect(path: &Path) -> Result<(), String> {
     Ok(())
 }
 
-fn convert(input: &Path, output: &Path, to: Option<&str>) -> Result<(), String> {
+fn convert(
+    input: &Path,
+    output: &Path,
+    to: Option<&str>,
+    describe: Option<&Path>,
+) -> Result<(), String> {
     if !input.exists() {
         return Err(format!("{}: no such file or folder", input.display()));
     }
@@ -284,7 +330,7 @@ fn convert(input: &Path, output: &Path, to: Option<&str>) -> Result<(), String> 
         let m = read_person(input)?;
         return write_smpl_bvh(output, &m.positions, 30.0);
     }
-    let source = MotionSource::open(input)?;
+    let source = open_source(input, describe)?;
     let to = to.unwrap_or(match source {
         MotionSource::InterHuman(_) => "bvh",
         MotionSource::BvhPairs(..) => "interhuman",

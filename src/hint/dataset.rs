@@ -78,6 +78,15 @@ impl MotionSource {
         ))
     }
 
+    /// Opens `root` as a BVH-pair folder described by the file `description`
+    /// (for folders that hold no `hint-dataset.json` and may be read-only).
+    pub fn open_described(root: &Path, description: &Path) -> Result<MotionSource, String> {
+        Ok(MotionSource::BvhPairs(
+            root.to_path_buf(),
+            PairsDescription::read(description)?,
+        ))
+    }
+
     /// Clip ids of a split.
     pub fn split_ids(&self, split: Split) -> Result<Vec<String>, String> {
         match self {

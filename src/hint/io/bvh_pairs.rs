@@ -44,10 +44,7 @@ impl PairsDescription {
     pub fn detect(root: &Path) -> Result<PairsDescription, String> {
         let desc = root.join(DESCRIPTION_FILE);
         if desc.is_file() {
-            let text = std::fs::read_to_string(&desc)
-                .map_err(|e| format!("{}: cannot read: {e}", desc.display()))?;
-            return serde_json::from_str(&text)
-                .map_err(|e| format!("{}: not a dataset description: {e}", desc.display()));
+            return PairsDescription::read(&desc);
         }
         let tsv = root.join("PAIRS.tsv");
         if tsv.is_file() {
@@ -60,6 +57,14 @@ impl PairsDescription {
             "{}: not a BVH-pair folder: no {DESCRIPTION_FILE}, no PAIRS.tsv, no 60/ and 61/ salsa folders",
             root.display()
         ))
+    }
+
+    /// Reads a description file (JSON; the schema is this struct's serde form).
+    pub fn read(path: &Path) -> Result<PairsDescription, String> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| format!("{}: cannot read: {e}", path.display()))?;
+        serde_json::from_str(&text)
+            .map_err(|e| format!("{}: not a dataset description: {e}", path.display()))
     }
 
     /// Loads every take as a [`Scene`] (22 joints, metres, Y-up, each person floored).
