@@ -133,3 +133,78 @@ fn a_reference_value_perturbed_by_1e3_is_caught() {
         assert!(r.unwrap_err().contains(key));
     }
 }
+
+/// `meta.source` of the fixture, e.g. "60_10_scaled.bvh + 61_10_scaled.bvh, frames
+/// 121:243:2, scale 1.6": file names, raw BVH frame range and step, scale.
+/// (files, (first, end, step), scale).
+type Source = (Vec<String>, (usize, usize, usize), f32);
+
+fn parse_source(meta: &str) -> Option<Source> {
+    let (files, rest) = meta.split_once(", frames ")?;
+    let (range, scale) = rest.split_once(", scale ")?;
+    let r: Vec<usize> = range
+        .split(':')
+        .map(|s| s.trim().parse().ok())
+        .collect::<Option<_>>()?;
+    let files = files.split('+').map(|f| f.trim().to_string()).collect();
+    Some((
+        files,
+        (*r.first()?, *r.get(1)?, *r.get(2)?),
+        scale.trim().parse().ok()?,
+    ))
+}
+
+#[test]
+fn bvh_reader_and_daz_mapping_reproduce_the_fixture_positions() {
+    use hint::hint::features::yup_to_zup;
+    use hint::hint::io::bvh::Bvh;
+    use hint::hint::retarget::daz_mapping;
+    let fx = fixture();
+    let Some((files, (a, b, step), scale)) = fx["meta"]["source"].as_str().and_then(parse_source)
+    else {
+        println!(
+            "skipping: fixture source {:?} is not a salsa BVH range",
+            fx["meta"]["source"]
+        );
+        return;
+    };
+    let Some(root) = common_data() else { return };
+    let mut worst = 0.0f32;
+    for (file, key) in files
+        .iter()
+        .zip(["person1_positions_zup", "person2_positions_zup"])
+    {
+        let subject = file.split('_').next().unwrap_or("");
+        let Ok(bvh) = Bvh::read(&root.join(subject).join(file)) else {
+            println!("skipping: {file} is not in {}", root.display());
+            return;
+        };
+        let reference = floats(&fx, key);
+        let mapping = daz_mapping();
+        for (k, t) in (a..b).step_by(step).enumerate() {
+            let pose = mapping.apply(&bvh, &bvh.fk_frame(t));
+            for j in 0..J {
+                let ours = yup_to_zup(pose[j] * scale);
+                let r = Vec3::from_slice(&reference[(k * J + j) * 3..(k * J + j) * 3 + 3]);
+                worst = worst.max((ours - r).length());
+            }
+        }
+    }
+    println!("fixture positions from our BVH reader + Daz mapping: max error {worst:.2e} m");
+    assert!(worst < 1e-5, "{worst}");
+}
+
+fn common_data() -> Option<std::path::PathBuf> {
+    let base = std::env::var("HINT_DATA")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|_| {
+            std::path::PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data"))
+        });
+    let p = base.join("cmu-salsa");
+    if p.is_dir() {
+        Some(p)
+    } else {
+        println!("skipping: real data {} is absent", p.display());
+        None
+    }
+}

@@ -48,7 +48,7 @@ impl PairsDescription {
         }
         let tsv = root.join("PAIRS.tsv");
         if tsv.is_file() {
-            return cmu_interaction(root, &tsv);
+            return cmu_interaction(&tsv);
         }
         if root.join("60").is_dir() && root.join("61").is_dir() {
             return Ok(cmu_salsa(root));
@@ -123,7 +123,7 @@ impl PairsDescription {
 
 /// CMU subjects 18↔19, 20↔21, 22↔23 (`PAIRS.tsv`: pair_id, file_A, file_B, description,
 /// frames, fps). The listed fps becomes the conversion's source rate.
-fn cmu_interaction(root: &Path, tsv: &Path) -> Result<PairsDescription, String> {
+fn cmu_interaction(tsv: &Path) -> Result<PairsDescription, String> {
     let text =
         std::fs::read_to_string(tsv).map_err(|e| format!("{}: cannot read: {e}", tsv.display()))?;
     let mut takes = Vec::new();
@@ -172,7 +172,6 @@ fn cmu_interaction(root: &Path, tsv: &Path) -> Result<PairsDescription, String> 
     if takes.is_empty() {
         return Err(format!("{}: no pairs listed", tsv.display()));
     }
-    let _ = root;
     Ok(PairsDescription {
         name: "cmu-interaction".into(),
         conversion: BvhConversion {
