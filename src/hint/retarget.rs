@@ -421,3 +421,42 @@ pub fn floor_person(m: &mut PersonMotion) {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn bvh_with_rows(rows: &[[f32; 9]]) -> Bvh {
+        let mut s = String::from(
+            "HIERARCHY\nROOT r\n{\n OFFSET 0 0 0\n CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation\n JOINT a\n {\n  OFFSET 0 1 0\n  CHANNELS 3 Zrotation Xrotation Yrotation\n  End Site\n  {\n   OFFSET 0 1 0\n  }\n }\n}\nMOTION\n",
+        );
+        s.push_str(&format!("Frames: {}\nFrame Time: 0.01\n", rows.len()));
+        for r in rows {
+            let v: Vec<String> = r.iter().map(|x| x.to_string()).collect();
+            s.push_str(&v.join(" "));
+            s.push('\n');
+        }
+        Bvh::parse(&s, "t").unwrap()
+    }
+
+    #[test]
+    fn stuck_channels_are_trimmed_but_noise_and_dead_channels_are_not() {
+        // Frame 0 is the T-pose; joint a's Z channel is stuck at 0 for frames 1..=3 and
+        // then jumps; its X channel drifts off 0 by 1e-6 (noise); Y is dead (always 0).
+        let mut rows = vec![[0.0f32; 9]; 8];
+        for (t, r) in rows.iter_mut().enumerate().skip(1) {
+            r[3] = t as f32; // root rotation moves from frame 1
+            if t >= 4 {
+                r[6] = 30.0 + t as f32;
+            }
+            if t >= 2 {
+                r[7] = 1e-6;
+            }
+        }
+        let b = bvh_with_rows(&rows);
+        assert_eq!(stuck_leading_frames(&b, 1), 3);
+        rows[4][6] = 0.0;
+        rows[5][6] = 1e-6;
+        assert_eq!(stuck_leading_frames(&bvh_with_rows(&rows), 1), 0);
+    }
+}
