@@ -362,6 +362,8 @@ pub fn batch(windows: &[(SceneWindow, String)], stats: &NormStats) -> WindowBatc
 /// augmentation with probability 1/2 and a random person order, all from a seed.
 pub struct WindowSampler {
     clips: Vec<Clip>,
+    /// Mirrored copies, computed once (empty without augmentation).
+    mirrored: Vec<Clip>,
     run_len: usize,
     augment: bool,
     rng: SeededRng,
@@ -392,8 +394,14 @@ impl WindowSampler {
                 H + K * run_len + 1
             ));
         }
+        let mirrored = if augment {
+            clips.iter().map(Clip::mirrored).collect()
+        } else {
+            Vec::new()
+        };
         Ok(WindowSampler {
             clips,
+            mirrored,
             run_len,
             augment,
             rng: SeededRng::new(seed),
@@ -414,15 +422,15 @@ impl WindowSampler {
     /// The next run: `run_len` consecutive windows of one (augmented) clip and a caption.
     pub fn next_run(&mut self) -> (Vec<SceneWindow>, String) {
         let (c, w0) = self.runs[self.rng.below(self.runs.len())];
-        let mut clip = self.clips[c].clone();
+        let mut clip = &self.clips[c];
+        let mut order: Vec<usize> = (0..clip.scene.persons.len()).collect();
         if self.augment {
             if self.rng.below(2) == 1 {
-                clip = clip.mirrored();
+                clip = &self.mirrored[c];
             }
-            let mut order: Vec<usize> = (0..clip.scene.persons.len()).collect();
             self.rng.shuffle(&mut order);
-            clip = clip.reordered(&order);
         }
+        let clip = clip.reordered(&order);
         let caption = if clip.scene.captions.is_empty() {
             String::new()
         } else {
