@@ -1,7 +1,8 @@
 //! BVH: read → 22 joints → write → read round trips, retargeting of the real CMU and
 //! Daz skeletons, resampling, and the errors malformed files give.
 
-mod common;
+mod data_support;
+use data_support as common;
 
 use hint::hint::io::bvh::Bvh;
 use hint::hint::io::bvh_pairs::{PairsDescription, TakeDescription};

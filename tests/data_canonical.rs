@@ -2,7 +2,8 @@
 //! invariance to a rigid yaw + translation of the whole scene, composition of relative
 //! transforms, partner histories, and mirror equivariance of the windows.
 
-mod common;
+mod data_support;
+use data_support as common;
 
 use glam::Vec3;
 use hint::hint::canonical::{Rigid, H};

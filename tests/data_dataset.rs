@@ -1,6 +1,7 @@
 //! Datasets: normalisation statistics, the run sampler, augmentations, splits, tensors.
 
-mod common;
+mod data_support;
+use data_support as common;
 
 use hint::hint::canonical::{H, K};
 use hint::hint::dataset::{

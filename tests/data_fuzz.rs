@@ -2,7 +2,8 @@
 //! `.npy` files (fixed seed). Every case must return Ok or Err, never panic, through the
 //! whole chain reader → retarget → rotations → features.
 
-mod common;
+mod data_support;
+use data_support as common;
 
 use hint::hint::features::process_person;
 use hint::hint::io::bvh::Bvh;

@@ -1,7 +1,8 @@
 //! The InterHuman layout on a tiny folder the test writes; npy variants and bad inputs;
 //! an InterHuman folder and a BVH-pair folder as interchangeable sources.
 
-mod common;
+mod data_support;
+use data_support as common;
 
 use hint::hint::data_cli::{run, DataCommand};
 use hint::hint::dataset::{MotionSource, Split};
