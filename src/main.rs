@@ -20,6 +20,8 @@ struct Cli {
 enum Command {
     /// Report the build: version, features, threads, SIMD level detected.
     Info,
+    /// The text encoder (all-MiniLM-L6-v2): fetch its weights, encode captions.
+    Text(hint::hint::text::cli::TextArgs),
 }
 
 fn simd_level() -> &'static str {
@@ -40,6 +42,7 @@ fn simd_level() -> &'static str {
 
 fn run(cli: Cli) -> Result<(), String> {
     match cli.command {
+        Command::Text(args) => hint::hint::text::cli::run(args),
         Command::Info => {
             println!("hint {}", env!("CARGO_PKG_VERSION"));
             let features: Vec<&str> = Vec::new();

@@ -1,1 +1,3 @@
 //! The HINT method: motion data, canonical space, text, VAE, denoiser, training, generation.
+
+pub mod text;
