@@ -17,14 +17,20 @@
 //! [`MiniLm::forward_reference`] runs, as the independent check), minus the wasted work;
 //! [`BatchOutput::padded`] returns the padded form and its mask for consumers that want it.
 //!
-//! Weights are PyTorch `[out, in]` matrices used as stored (`Transpose::T`); Q, K and V are
-//! concatenated into one `[3D, D]` matrix at load time so each layer starts with one GEMM.
+//! Weights are stored by PyTorch as `[out, in]`; they are transposed once at load time to
+//! `[in, out]` so every GEMM runs `x · W` with both operands untransposed. matrixmultiply packs
+//! either layout, but the untransposed one packs faster: on this machine a 20-row
+//! `[20, 384] · [384, 1152]` product took 0.73 ms against 0.92 ms with `Transpose::T` (same
+//! bits either way, as packing does not change the summation order). Q, K and V are
+//! concatenated into one `[D, 3D]` matrix so each layer starts with one GEMM, and each bias is
+//! written into the output before the GEMM accumulates onto it, together with the residual
+//! where one follows, which saves two passes over the activations per sub-layer.
 
 use rayon::prelude::*;
 
 use super::TextError;
 use crate::tensor::gemm::{gemm, Transpose};
-use crate::tensor::kernels::{gelu_erf_slice, layer_norm_rows, softmax_rows};
+use crate::tensor::kernels::{for_each_row, gelu_erf_slice, layer_norm_rows, softmax_rows};
 use crate::tensor::Tensor;
 
 /// Sizes of a BERT encoder.
@@ -67,9 +73,9 @@ impl MiniLmConfig {
     }
 }
 
-/// One post-LN encoder layer's weights.
+/// One post-LN encoder layer's weights; matrices are `[in, out]`.
 struct Layer {
-    /// `[3D, D]`: rows 0..D are Wq, D..2D Wk, 2D..3D Wv.
+    /// `[D, 3D]`: columns 0..D are Wq, D..2D Wk, 2D..3D Wv.
     qkv_w: Vec<f32>,
     qkv_b: Vec<f32>,
     out_w: Vec<f32>,
@@ -168,15 +174,15 @@ impl MiniLm {
             qkv_b.extend(g("attention.self.key.bias", &[d])?);
             qkv_b.extend(g("attention.self.value.bias", &[d])?);
             layers.push(Layer {
-                qkv_w,
+                qkv_w: to_in_out(&qkv_w, 3 * d, d),
                 qkv_b,
-                out_w: g("attention.output.dense.weight", &[d, d])?,
+                out_w: to_in_out(&g("attention.output.dense.weight", &[d, d])?, d, d),
                 out_b: g("attention.output.dense.bias", &[d])?,
                 ln1_g: g("attention.output.LayerNorm.weight", &[d])?,
                 ln1_b: g("attention.output.LayerNorm.bias", &[d])?,
-                ff_in_w: g("intermediate.dense.weight", &[f, d])?,
+                ff_in_w: to_in_out(&g("intermediate.dense.weight", &[f, d])?, f, d),
                 ff_in_b: g("intermediate.dense.bias", &[f])?,
-                ff_out_w: g("output.dense.weight", &[d, f])?,
+                ff_out_w: to_in_out(&g("output.dense.weight", &[d, f])?, d, f),
                 ff_out_b: g("output.dense.bias", &[d])?,
                 ln2_g: g("output.LayerNorm.weight", &[d])?,
                 ln2_b: g("output.LayerNorm.bias", &[d])?,
@@ -226,15 +232,19 @@ impl MiniLm {
     /// using `sum` (`[R, D]`) as scratch.
     fn embed_into(&self, seqs: &[&[u32]], offsets: &[usize], sum: &mut [f32], out: &mut [f32]) {
         let d = self.cfg.hidden;
+        // (id, position) of every packed row.
+        let mut rows = Vec::with_capacity(offsets[seqs.len()]);
         for (s, ids) in seqs.iter().enumerate() {
-            for (t, &id) in ids.iter().enumerate() {
-                let row = &mut sum[(offsets[s] + t) * d..(offsets[s] + t + 1) * d];
-                let (w, p) = (&self.word[id as usize * d..][..d], &self.pos[t * d..][..d]);
-                for (j, v) in row.iter_mut().enumerate() {
-                    *v = w[j] + p[j] + self.typ[j];
-                }
-            }
+            debug_assert_eq!(rows.len(), offsets[s]);
+            rows.extend(ids.iter().enumerate().map(|(t, &id)| (id as usize, t)));
         }
+        for_each_row(sum, d, |r, row| {
+            let (id, t) = rows[r];
+            let (w, p) = (&self.word[id * d..][..d], &self.pos[t * d..][..d]);
+            for (j, v) in row.iter_mut().enumerate() {
+                *v = w[j] + p[j] + self.typ[j];
+            }
+        });
         let rows = out.len() / d;
         let (mut mean, mut rstd) = (vec![0.0f32; rows], vec![0.0f32; rows]);
         let (g, b) = (Some(&self.emb_ln_g[..]), Some(&self.emb_ln_b[..]));
@@ -276,18 +286,24 @@ impl MiniLm {
 
         let scale = 1.0 / (dh as f32).sqrt();
         for layer in &self.layers {
-            linear(&x, &layer.qkv_w, &layer.qkv_b, &mut qkv, d, 3 * d);
+            linear(&x, &layer.qkv_w, &layer.qkv_b, None, &mut qkv, d, 3 * d);
             split_heads(&qkv, &mut heads, r, nh, dh, scale);
             attention(&heads, &mut ctx_h, &offsets, nh, dh);
             merge_heads(&ctx_h, &mut ctx, r, nh, dh);
-            linear(&ctx, &layer.out_w, &layer.out_b, &mut tmp, d, d);
-            add_into(&mut tmp, &x);
+            linear(&ctx, &layer.out_w, &layer.out_b, Some(&x), &mut tmp, d, d);
             let (g, b) = (Some(&layer.ln1_g[..]), Some(&layer.ln1_b[..]));
             layer_norm_rows(&tmp, g, b, cfg.eps, &mut x, &mut mean, &mut rstd, d);
-            linear(&x, &layer.ff_in_w, &layer.ff_in_b, &mut ff, d, f);
+            linear(&x, &layer.ff_in_w, &layer.ff_in_b, None, &mut ff, d, f);
             gelu_erf_slice(&ff, &mut ff_act);
-            linear(&ff_act, &layer.ff_out_w, &layer.ff_out_b, &mut tmp, f, d);
-            add_into(&mut tmp, &x);
+            linear(
+                &ff_act,
+                &layer.ff_out_w,
+                &layer.ff_out_b,
+                Some(&x),
+                &mut tmp,
+                f,
+                d,
+            );
             let (g, b) = (Some(&layer.ln2_g[..]), Some(&layer.ln2_b[..]));
             layer_norm_rows(&tmp, g, b, cfg.eps, &mut x, &mut mean, &mut rstd, d);
         }
@@ -390,7 +406,7 @@ impl MiniLm {
     }
 }
 
-/// `x[R, K] · Wᵀ + b` with `W` stored `[N, K]`, as a plain triple loop summed in `f64`.
+/// `x[R, K] · W + b` with `W` stored `[K, N]`, as a plain triple loop summed in `f64`.
 fn naive_linear(x: &[f32], w: &[f32], b: &[f32], k: usize, n: usize) -> Vec<f32> {
     let rows = x.len() / k;
     let mut y = vec![0.0f32; rows * n];
@@ -398,7 +414,7 @@ fn naive_linear(x: &[f32], w: &[f32], b: &[f32], k: usize, n: usize) -> Vec<f32>
         for j in 0..n {
             let mut acc = b[j] as f64;
             for p in 0..k {
-                acc += x[i * k + p] as f64 * w[j * k + p] as f64;
+                acc += x[i * k + p] as f64 * w[p * n + j] as f64;
             }
             y[i * n + j] = acc as f32;
         }
@@ -406,14 +422,38 @@ fn naive_linear(x: &[f32], w: &[f32], b: &[f32], k: usize, n: usize) -> Vec<f32>
     y
 }
 
-/// `y[R, N] = x[R, K] · Wᵀ + b` with `W` stored `[N, K]`: rows of `y` start as the bias and
-/// the GEMM accumulates onto them, which saves a separate bias pass.
-fn linear(x: &[f32], w: &[f32], b: &[f32], y: &mut [f32], k: usize, n: usize) {
-    let rows = x.len() / k;
-    for row in y.chunks_mut(n) {
-        row.copy_from_slice(b);
+/// PyTorch's `[out, in]` matrix `w` rewritten as `[in, out]`.
+fn to_in_out(w: &[f32], out: usize, inp: usize) -> Vec<f32> {
+    let mut t = vec![0.0f32; w.len()];
+    for o in 0..out {
+        for i in 0..inp {
+            t[i * out + o] = w[o * inp + i];
+        }
     }
-    gemm(rows, k, n, x, Transpose::N, w, Transpose::T, y, true);
+    t
+}
+
+/// `y[R, N] = x[R, K] · W + b (+ residual)` with `W` stored `[K, N]`: each row of `y` starts
+/// as the bias (plus the residual row, `[R, N]`, when given) and the GEMM accumulates onto it.
+fn linear(
+    x: &[f32],
+    w: &[f32],
+    b: &[f32],
+    residual: Option<&[f32]>,
+    y: &mut [f32],
+    k: usize,
+    n: usize,
+) {
+    let rows = x.len() / k;
+    for_each_row(y, n, |r, row| match residual {
+        Some(res) => {
+            for ((o, &bv), &rv) in row.iter_mut().zip(b).zip(&res[r * n..(r + 1) * n]) {
+                *o = bv + rv;
+            }
+        }
+        None => row.copy_from_slice(b),
+    });
+    gemm(rows, k, n, x, Transpose::N, w, Transpose::N, y, true);
 }
 
 /// `acc += x`, elementwise (the residual connections).
@@ -427,27 +467,29 @@ fn add_into(acc: &mut [f32], x: &[f32]) {
 /// rows of one sequence are contiguous. Q is multiplied by `scale` = 1/√DH on the way.
 fn split_heads(qkv: &[f32], heads: &mut [f32], r: usize, nh: usize, dh: usize, scale: f32) {
     let d = nh * dh;
-    for (row, src) in qkv.chunks(3 * d).enumerate() {
-        for part in 0..3 {
-            let mul = if part == 0 { scale } else { 1.0 };
-            for h in 0..nh {
-                let from = &src[part * d + h * dh..][..dh];
-                let to = &mut heads[((part * nh + h) * r + row) * dh..][..dh];
-                for (o, v) in to.iter_mut().zip(from) {
-                    *o = v * mul;
-                }
+    if r == 0 {
+        return;
+    }
+    // One "row" of the output is the whole [R, DH] block of one (part, head).
+    for_each_row(heads, r * dh, |blk, block| {
+        let (part, h) = (blk / nh, blk % nh);
+        let mul = if part == 0 { scale } else { 1.0 };
+        for (row, to) in block.chunks_mut(dh).enumerate() {
+            let from = &qkv[row * 3 * d + part * d + h * dh..][..dh];
+            for (o, v) in to.iter_mut().zip(from) {
+                *o = v * mul;
             }
         }
-    }
+    });
 }
 
 /// `[NH, R, DH]` back to `[R, NH·DH]`.
 fn merge_heads(ctx_h: &[f32], ctx: &mut [f32], r: usize, nh: usize, dh: usize) {
-    for (row, dst) in ctx.chunks_mut(nh * dh).enumerate() {
+    for_each_row(ctx, nh * dh, |row, dst| {
         for h in 0..nh {
             dst[h * dh..(h + 1) * dh].copy_from_slice(&ctx_h[(h * r + row) * dh..][..dh]);
         }
-    }
+    });
 }
 
 /// Scaled dot-product attention for every (head, sequence) pair, in parallel.

@@ -1,0 +1,86 @@
+//! Text encoder speed: one 20-token caption, and a batch of 64 such captions, on 2 threads.
+//!
+//! Run: `cargo bench --bench text_encoder` (weights from `HINT_TEXT_ENCODER` or the cache,
+//! fetched on first use). Prints the median and the fastest of timed repeats after warm-up.
+
+use std::time::Instant;
+
+use hint::hint::text::TextEncoder;
+
+/// Median and minimum of `reps` timings of `f`, in milliseconds, after `warm` untimed calls.
+fn time_ms(warm: usize, reps: usize, mut f: impl FnMut()) -> (f64, f64) {
+    for _ in 0..warm {
+        f();
+    }
+    let mut t: Vec<f64> = (0..reps)
+        .map(|_| {
+            let s = Instant::now();
+            f();
+            s.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    t.sort_by(|a, b| a.total_cmp(b));
+    (t[t.len() / 2], t[0])
+}
+
+fn main() {
+    let threads = std::env::var("HINT_BENCH_THREADS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(2);
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .expect("a rayon pool");
+    // Enter the pool once: every GEMM split and attention task then runs on warm workers.
+    pool.install(|| {
+        let enc = match TextEncoder::open(None) {
+            Ok(e) => e,
+            Err(e) => {
+                eprintln!("text_encoder bench: {e}");
+                std::process::exit(1);
+            }
+        };
+        // 18 word pieces + [CLS] + [SEP] = 20 tokens.
+        let caption = "a man walks up to a woman, takes her hands and they slowly dance in a circle";
+        let ids = enc.tokenizer().encode(caption).ids;
+        assert_eq!(ids.len(), 20, "the bench caption should be 20 tokens, is {}", ids.len());
+        let model = enc.model();
+
+        let (tok_med, _) = time_ms(20, 200, || {
+            std::hint::black_box(enc.tokenizer().encode(caption));
+        });
+        let one: Vec<&[u32]> = vec![&ids];
+        let (one_med, one_min) = time_ms(5, 50, || {
+            std::hint::black_box(model.forward(&one));
+        });
+        let batch: Vec<&[u32]> = vec![&ids; 64];
+        let (b_med, b_min) = time_ms(2, 15, || {
+            std::hint::black_box(model.forward(&batch));
+        });
+        let texts = vec![caption; 64];
+        let (e_med, _) = time_ms(2, 15, || {
+            std::hint::black_box(enc.encode_batch(&texts));
+        });
+        let flop_per_token: f64 = {
+            let c = model.config();
+            let (d, f) = (c.hidden as f64, c.intermediate as f64);
+            c.layers as f64 * 2.0 * (4.0 * d * d + 2.0 * d * f)
+        };
+        println!("text_encoder bench, {threads} threads, caption of {} tokens", ids.len());
+        println!("  tokenize one caption            {tok_med:8.4} ms");
+        println!(
+            "  encode one caption (forward)    {one_med:8.3} ms median, {one_min:.3} ms min  ({:.1} GFLOP/s)",
+            flop_per_token * 20.0 / one_med / 1e6
+        );
+        println!(
+            "  encode batch of 64 (forward)    {b_med:8.3} ms median, {b_min:.3} ms min  = {:.3} ms per caption ({:.1} GFLOP/s)",
+            b_med / 64.0,
+            flop_per_token * 20.0 * 64.0 / b_med / 1e6
+        );
+        println!(
+            "  encode_batch of 64 texts (tokenize + forward + copy out) {e_med:8.3} ms = {:.3} ms per caption",
+            e_med / 64.0
+        );
+    });
+}
