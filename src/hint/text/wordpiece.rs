@@ -18,6 +18,13 @@
 //! - Special-token spellings inside the text (`"[MASK]"`) are plain text here: they become
 //!   `[`, `mask`, `]`. User captions can therefore never inject control tokens.
 //! - Emoji and other symbols missing from the vocabulary turn their whole word into `[UNK]`.
+//!
+//! Checked against the Hugging Face `tokenizers` library (which all-MiniLM-L6-v2 ships for, and
+//! which produced the reference fixtures) on every code point of U+0000–U+31FFF and
+//! U+E0000–U+10FFFF: the two agree except on about 700 rare code points whose Unicode category
+//! is newer than that library's tables (our tables, from `unicode-properties`, are more recent)
+//! and on U+2B820–U+2B91F, which that library's CJK range misses by a typo (we follow BERT's
+//! original definition). `tests/text_tokenizer.rs` checks 217 texts against it.
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -245,18 +252,18 @@ pub fn is_whitespace(c: char) -> bool {
     matches!(c, '\t' | '\n' | '\r') || c.is_whitespace()
 }
 
-/// Control characters BERT deletes: categories Cc, Cf, Cn and Co, except tab/newline/CR
-/// (which are whitespace).
+/// Control characters BERT deletes: categories Cc, Cf and Co, except tab/newline/CR (which
+/// are whitespace).
+///
+/// Unassigned code points (Cn) are kept, as the Hugging Face tokenizer that all-MiniLM-L6-v2
+/// ships with keeps them: they end up inside an `[UNK]` word rather than silently vanishing.
 pub fn is_control(c: char) -> bool {
     if matches!(c, '\t' | '\n' | '\r') {
         return false;
     }
     matches!(
         c.general_category(),
-        GeneralCategory::Control
-            | GeneralCategory::Format
-            | GeneralCategory::Unassigned
-            | GeneralCategory::PrivateUse
+        GeneralCategory::Control | GeneralCategory::Format | GeneralCategory::PrivateUse
     )
 }
 
