@@ -6,6 +6,26 @@
 use std::time::Instant;
 
 use hint::hint::text::TextEncoder;
+use hint::tensor::gemm::{gemm, Transpose};
+
+/// The encoder's matrix products alone for `rows` packed tokens: per layer `[rows, D]·[D, 3D]`,
+/// `[rows, D]·[D, D]`, `[rows, D]·[D, F]`, `[rows, F]·[F, D]`. The floor the forward pass is
+/// compared with, side by side in the same run (absolute times on a shared machine drift).
+fn matmul_floor(rows: usize, layers: usize, d: usize, f: usize) -> impl FnMut() {
+    let shapes = [(d, 3 * d), (d, d), (d, f), (f, d)];
+    let bufs: Vec<(Vec<f32>, Vec<f32>, Vec<f32>)> = shapes
+        .iter()
+        .map(|&(k, n)| (vec![0.01; rows * k], vec![0.02; k * n], vec![0.0; rows * n]))
+        .collect();
+    let mut bufs = bufs;
+    move || {
+        for _ in 0..layers {
+            for (&(k, n), (a, b, c)) in shapes.iter().zip(bufs.iter_mut()) {
+                gemm(rows, k, n, a, Transpose::N, b, Transpose::N, c, true);
+            }
+        }
+    }
+}
 
 /// Median and minimum of `reps` timings of `f`, in milliseconds, after `warm` untimed calls.
 fn time_ms(warm: usize, reps: usize, mut f: impl FnMut()) -> (f64, f64) {
@@ -62,6 +82,9 @@ fn main() {
         let (e_med, _) = time_ms(2, 15, || {
             std::hint::black_box(enc.encode_batch(&texts));
         });
+        let c = model.config();
+        let (f1_med, _) = time_ms(5, 50, matmul_floor(20, c.layers, c.hidden, c.intermediate));
+        let (f64_med, _) = time_ms(2, 15, matmul_floor(20 * 64, c.layers, c.hidden, c.intermediate));
         let flop_per_token: f64 = {
             let c = model.config();
             let (d, f) = (c.hidden as f64, c.intermediate as f64);
@@ -77,6 +100,11 @@ fn main() {
             "  encode batch of 64 (forward)    {b_med:8.3} ms median, {b_min:.3} ms min  = {:.3} ms per caption ({:.1} GFLOP/s)",
             b_med / 64.0,
             flop_per_token * 20.0 * 64.0 / b_med / 1e6
+        );
+        println!(
+            "  matmuls alone (the floor):      one caption {f1_med:.3} ms ({:.0}% of the forward), batch of 64 {f64_med:.3} ms ({:.0}%)",
+            100.0 * f1_med / one_med,
+            100.0 * f64_med / b_med
         );
         println!(
             "  encode_batch of 64 texts (tokenize + forward + copy out) {e_med:8.3} ms = {:.3} ms per caption",

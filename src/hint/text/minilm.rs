@@ -14,7 +14,7 @@
 //! Batching: the rows of all sequences are packed one after another with no padding, so the
 //! GEMMs never spend work on padding and attention for a sequence reads only its own keys.
 //! That is the same computation as a padded `[B, Lmax]` batch with a key-padding mask (which
-//! [`MiniLm::forward_reference`] runs, as the independent check), minus the wasted work;
+//! [`MiniLm::forward_reference`] in [`super::reference`] runs, as the independent check), minus the wasted work;
 //! [`BatchOutput::padded`] returns the padded form and its mask for consumers that want it.
 //!
 //! Weights are stored by PyTorch as `[out, in]`; they are transposed once at load time to
@@ -74,31 +74,31 @@ impl MiniLmConfig {
 }
 
 /// One post-LN encoder layer's weights; matrices are `[in, out]`.
-struct Layer {
+pub(super) struct Layer {
     /// `[D, 3D]`: columns 0..D are Wq, D..2D Wk, 2D..3D Wv.
-    qkv_w: Vec<f32>,
-    qkv_b: Vec<f32>,
-    out_w: Vec<f32>,
-    out_b: Vec<f32>,
-    ln1_g: Vec<f32>,
-    ln1_b: Vec<f32>,
-    ff_in_w: Vec<f32>,
-    ff_in_b: Vec<f32>,
-    ff_out_w: Vec<f32>,
-    ff_out_b: Vec<f32>,
-    ln2_g: Vec<f32>,
-    ln2_b: Vec<f32>,
+    pub(super) qkv_w: Vec<f32>,
+    pub(super) qkv_b: Vec<f32>,
+    pub(super) out_w: Vec<f32>,
+    pub(super) out_b: Vec<f32>,
+    pub(super) ln1_g: Vec<f32>,
+    pub(super) ln1_b: Vec<f32>,
+    pub(super) ff_in_w: Vec<f32>,
+    pub(super) ff_in_b: Vec<f32>,
+    pub(super) ff_out_w: Vec<f32>,
+    pub(super) ff_out_b: Vec<f32>,
+    pub(super) ln2_g: Vec<f32>,
+    pub(super) ln2_b: Vec<f32>,
 }
 
 /// The frozen encoder.
 pub struct MiniLm {
-    cfg: MiniLmConfig,
-    word: Vec<f32>,
-    pos: Vec<f32>,
-    typ: Vec<f32>,
-    emb_ln_g: Vec<f32>,
-    emb_ln_b: Vec<f32>,
-    layers: Vec<Layer>,
+    pub(super) cfg: MiniLmConfig,
+    pub(super) word: Vec<f32>,
+    pub(super) pos: Vec<f32>,
+    pub(super) typ: Vec<f32>,
+    pub(super) emb_ln_g: Vec<f32>,
+    pub(super) emb_ln_b: Vec<f32>,
+    pub(super) layers: Vec<Layer>,
 }
 
 /// Reads F32 tensors by name from a safetensors file, checking every shape.
@@ -211,7 +211,7 @@ impl MiniLm {
     }
 
     /// Checks ids and lengths; out-of-range ids are a caller bug (the tokenizer never makes them).
-    fn check_input(&self, seqs: &[&[u32]]) {
+    pub(super) fn check_input(&self, seqs: &[&[u32]]) {
         for (s, ids) in seqs.iter().enumerate() {
             assert!(
                 ids.len() <= self.cfg.max_positions,
@@ -311,117 +311,6 @@ impl MiniLm {
     }
 }
 
-impl MiniLm {
-    /// Reference forward: the textbook computation on a padded batch, for testing
-    /// [`MiniLm::forward`] against.
-    ///
-    /// Sequences are padded with `[PAD]` (id 0) to `[B, Lmax]`; every matrix product is a
-    /// plain loop summed in `f64`; attention runs over all Lmax keys with an additive
-    /// key-padding mask (`-inf` at padding), the way PyTorch batches BERT. Padded rows are
-    /// computed and then dropped. Slow: for tests on small models and short batches.
-    pub fn forward_reference(&self, seqs: &[&[u32]]) -> BatchOutput {
-        self.check_input(seqs);
-        let cfg = &self.cfg;
-        let (d, f, nh, dh) = (cfg.hidden, cfg.intermediate, cfg.heads, cfg.head_dim());
-        let b = seqs.len();
-        let lmax = seqs.iter().map(|s| s.len()).max().unwrap_or(0);
-        let rows = b * lmax;
-        let mut x = vec![0.0f32; rows * d];
-        for s in 0..b {
-            for t in 0..lmax {
-                let id = seqs[s].get(t).copied().unwrap_or(0) as usize;
-                for j in 0..d {
-                    x[(s * lmax + t) * d + j] =
-                        self.word[id * d + j] + self.pos[t * d + j] + self.typ[j];
-                }
-            }
-        }
-        let ln = |x: &[f32], g: &[f32], bb: &[f32]| {
-            let mut out = vec![0.0f32; x.len()];
-            let n = x.len() / d;
-            let (mut m, mut r) = (vec![0.0; n], vec![0.0; n]);
-            layer_norm_rows(x, Some(g), Some(bb), cfg.eps, &mut out, &mut m, &mut r, d);
-            out
-        };
-        x = ln(&x, &self.emb_ln_g, &self.emb_ln_b);
-        // mask[s][j] = 0 for a real key, -inf for padding.
-        let mask: Vec<f32> = (0..rows)
-            .map(|i| {
-                if i % lmax.max(1) < seqs[i / lmax.max(1)].len() {
-                    0.0
-                } else {
-                    f32::NEG_INFINITY
-                }
-            })
-            .collect();
-        for layer in &self.layers {
-            let qkv = naive_linear(&x, &layer.qkv_w, &layer.qkv_b, d, 3 * d);
-            let mut ctx = vec![0.0f32; rows * d];
-            let mut scores = vec![0.0f32; lmax];
-            let mut probs = vec![0.0f32; lmax];
-            for s in 0..b {
-                for h in 0..nh {
-                    for i in 0..lmax {
-                        let q = &qkv[(s * lmax + i) * 3 * d + h * dh..][..dh];
-                        for (j, sc) in scores.iter_mut().enumerate() {
-                            let k = &qkv[(s * lmax + j) * 3 * d + d + h * dh..][..dh];
-                            let dot: f64 =
-                                q.iter().zip(k).map(|(a, c)| *a as f64 * *c as f64).sum();
-                            *sc = (dot / (dh as f64).sqrt()) as f32;
-                        }
-                        softmax_rows(
-                            &scores,
-                            Some(&mask[s * lmax..(s + 1) * lmax]),
-                            &mut probs,
-                            lmax,
-                        );
-                        for e in 0..dh {
-                            let mut acc = 0.0f64;
-                            for (j, p) in probs.iter().enumerate() {
-                                acc += *p as f64
-                                    * qkv[(s * lmax + j) * 3 * d + 2 * d + h * dh + e] as f64;
-                            }
-                            ctx[(s * lmax + i) * d + h * dh + e] = acc as f32;
-                        }
-                    }
-                }
-            }
-            let mut y = naive_linear(&ctx, &layer.out_w, &layer.out_b, d, d);
-            add_into(&mut y, &x);
-            x = ln(&y, &layer.ln1_g, &layer.ln1_b);
-            let h1 = naive_linear(&x, &layer.ff_in_w, &layer.ff_in_b, d, f);
-            let mut h2 = vec![0.0f32; h1.len()];
-            gelu_erf_slice(&h1, &mut h2);
-            let mut y = naive_linear(&h2, &layer.ff_out_w, &layer.ff_out_b, f, d);
-            add_into(&mut y, &x);
-            x = ln(&y, &layer.ln2_g, &layer.ln2_b);
-        }
-        let mut packed = Vec::new();
-        let mut offsets = vec![0];
-        for (s, ids) in seqs.iter().enumerate() {
-            packed.extend_from_slice(&x[s * lmax * d..(s * lmax + ids.len()) * d]);
-            offsets.push(offsets[s] + ids.len());
-        }
-        BatchOutput::new(packed, offsets, d)
-    }
-}
-
-/// `x[R, K] · W + b` with `W` stored `[K, N]`, as a plain triple loop summed in `f64`.
-fn naive_linear(x: &[f32], w: &[f32], b: &[f32], k: usize, n: usize) -> Vec<f32> {
-    let rows = x.len() / k;
-    let mut y = vec![0.0f32; rows * n];
-    for i in 0..rows {
-        for j in 0..n {
-            let mut acc = b[j] as f64;
-            for p in 0..k {
-                acc += x[i * k + p] as f64 * w[p * n + j] as f64;
-            }
-            y[i * n + j] = acc as f32;
-        }
-    }
-    y
-}
-
 /// PyTorch's `[out, in]` matrix `w` rewritten as `[in, out]`.
 fn to_in_out(w: &[f32], out: usize, inp: usize) -> Vec<f32> {
     let mut t = vec![0.0f32; w.len()];
@@ -457,7 +346,7 @@ fn linear(
 }
 
 /// `acc += x`, elementwise (the residual connections).
-fn add_into(acc: &mut [f32], x: &[f32]) {
+pub(super) fn add_into(acc: &mut [f32], x: &[f32]) {
     for (a, v) in acc.iter_mut().zip(x) {
         *a += v;
     }
@@ -544,7 +433,7 @@ pub struct BatchOutput {
 impl BatchOutput {
     /// Packs the final states `hidden` (`[R, D]`, sequences back to back at `offsets`) and
     /// computes each sequence's mean-pooled, L2-normalised embedding.
-    fn new(hidden: Vec<f32>, offsets: Vec<usize>, d: usize) -> BatchOutput {
+    pub(super) fn new(hidden: Vec<f32>, offsets: Vec<usize>, d: usize) -> BatchOutput {
         let b = offsets.len() - 1;
         let mut sentences = vec![0.0f32; b * d];
         for s in 0..b {

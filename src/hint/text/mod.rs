@@ -9,6 +9,7 @@
 //!
 //! - [`wordpiece`]: the BERT uncased WordPiece tokenizer.
 //! - [`minilm`]: the encoder itself (embeddings + 6 post-LN layers, no gradients).
+//! - [`reference`]: the padded, masked, `f64` textbook forward the fast one is tested against.
 //! - [`fetch`]: finding the weights, or downloading and verifying them once.
 //! - [`cache`]: encoded captions on disk, keyed by text and model checksum.
 //! - [`cli`]: `hint text fetch` and `hint text encode`.
@@ -19,6 +20,7 @@ pub mod cache;
 pub mod cli;
 pub mod fetch;
 pub mod minilm;
+pub mod reference;
 pub mod wordpiece;
 
 use std::fmt;
