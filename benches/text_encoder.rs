@@ -27,11 +27,25 @@ fn matmul_floor(rows: usize, layers: usize, d: usize, f: usize) -> impl FnMut() 
     }
 }
 
-/// Median and minimum of `reps` timings of `f`, in milliseconds, after `warm` untimed calls.
-fn time_ms(warm: usize, reps: usize, mut f: impl FnMut()) -> (f64, f64) {
+/// Nanoseconds all threads of this process have run, from `/proc/self/task/*/schedstat`
+/// (first field); `None` where that file does not exist. On a shared machine this is steadier
+/// than wall time: waiting for a core does not count.
+fn cpu_ns() -> Option<u64> {
+    let mut total = 0u64;
+    for task in std::fs::read_dir("/proc/self/task").ok()? {
+        let stat = std::fs::read_to_string(task.ok()?.path().join("schedstat")).ok()?;
+        total += stat.split_whitespace().next()?.parse::<u64>().ok()?;
+    }
+    Some(total)
+}
+
+/// Timings of `reps` calls of `f` after `warm` untimed ones: (median wall ms, fastest wall ms,
+/// mean CPU ms over all threads, or NaN where unavailable).
+fn time_ms(warm: usize, reps: usize, mut f: impl FnMut()) -> (f64, f64, f64) {
     for _ in 0..warm {
         f();
     }
+    let cpu0 = cpu_ns();
     let mut t: Vec<f64> = (0..reps)
         .map(|_| {
             let s = Instant::now();
@@ -39,8 +53,12 @@ fn time_ms(warm: usize, reps: usize, mut f: impl FnMut()) -> (f64, f64) {
             s.elapsed().as_secs_f64() * 1e3
         })
         .collect();
+    let cpu = match (cpu0, cpu_ns()) {
+        (Some(a), Some(b)) => (b - a) as f64 / 1e6 / reps as f64,
+        _ => f64::NAN,
+    };
     t.sort_by(|a, b| a.total_cmp(b));
-    (t[t.len() / 2], t[0])
+    (t[t.len() / 2], t[0], cpu)
 }
 
 fn main() {
@@ -67,47 +85,48 @@ fn main() {
         assert_eq!(ids.len(), 20, "the bench caption should be 20 tokens, is {}", ids.len());
         let model = enc.model();
 
-        let (tok_med, _) = time_ms(20, 200, || {
+        let (tok_med, _, _) = time_ms(20, 200, || {
             std::hint::black_box(enc.tokenizer().encode(caption));
         });
         let one: Vec<&[u32]> = vec![&ids];
-        let (one_med, one_min) = time_ms(5, 50, || {
+        let (one_med, one_min, one_cpu) = time_ms(5, 50, || {
             std::hint::black_box(model.forward(&one));
         });
         let batch: Vec<&[u32]> = vec![&ids; 64];
-        let (b_med, b_min) = time_ms(2, 15, || {
+        let (b_med, b_min, b_cpu) = time_ms(2, 15, || {
             std::hint::black_box(model.forward(&batch));
         });
         let texts = vec![caption; 64];
-        let (e_med, _) = time_ms(2, 15, || {
+        let (e_med, _, _) = time_ms(2, 15, || {
             std::hint::black_box(enc.encode_batch(&texts));
         });
         let c = model.config();
-        let (f1_med, _) = time_ms(5, 50, matmul_floor(20, c.layers, c.hidden, c.intermediate));
-        let (f64_med, _) = time_ms(2, 15, matmul_floor(20 * 64, c.layers, c.hidden, c.intermediate));
+        let (f1_med, _, f1_cpu) = time_ms(5, 50, matmul_floor(20, c.layers, c.hidden, c.intermediate));
+        let (f64_med, _, f64_cpu) = time_ms(2, 15, matmul_floor(20 * 64, c.layers, c.hidden, c.intermediate));
         let flop_per_token: f64 = {
             let c = model.config();
             let (d, f) = (c.hidden as f64, c.intermediate as f64);
             c.layers as f64 * 2.0 * (4.0 * d * d + 2.0 * d * f)
         };
         println!("text_encoder bench, {threads} threads, caption of {} tokens", ids.len());
-        println!("  tokenize one caption            {tok_med:8.4} ms");
+        println!("(wall: median and fastest; cpu: mean CPU time of all threads per call)");
+        println!("  tokenize one caption           {tok_med:9.4} ms");
         println!(
-            "  encode one caption (forward)    {one_med:8.3} ms median, {one_min:.3} ms min  ({:.1} GFLOP/s)",
+            "  forward, one caption           {one_med:9.3} ms median, {one_min:.3} ms min, cpu {one_cpu:.3} ms  ({:.1} GFLOP/s at the median)",
             flop_per_token * 20.0 / one_med / 1e6
         );
         println!(
-            "  encode batch of 64 (forward)    {b_med:8.3} ms median, {b_min:.3} ms min  = {:.3} ms per caption ({:.1} GFLOP/s)",
+            "  forward, batch of 64           {b_med:9.3} ms median, {b_min:.3} ms min, cpu {b_cpu:.3} ms  = {:.3} ms per caption ({:.1} GFLOP/s)",
             b_med / 64.0,
             flop_per_token * 20.0 * 64.0 / b_med / 1e6
         );
         println!(
-            "  matmuls alone (the floor):      one caption {f1_med:.3} ms ({:.0}% of the forward), batch of 64 {f64_med:.3} ms ({:.0}%)",
+            "  matmuls alone (the floor)      one caption {f1_med:.3} ms (cpu {f1_cpu:.3}), {:.0}% of the forward's wall; batch of 64 {f64_med:.3} ms (cpu {f64_cpu:.3}), {:.0}%",
             100.0 * f1_med / one_med,
             100.0 * f64_med / b_med
         );
         println!(
-            "  encode_batch of 64 texts (tokenize + forward + copy out) {e_med:8.3} ms = {:.3} ms per caption",
+            "  encode_batch, 64 texts (tokenize + forward + copy out) {e_med:.3} ms = {:.3} ms per caption",
             e_med / 64.0
         );
     });
