@@ -2,7 +2,9 @@
 //!
 //! - [`tape`]: [`Var`] (a cheap handle to a value in the graph), [`Gradients`], [`no_grad`].
 //! - [`ops`]: the differentiable operations, one file per family, each holding its forward,
-//!   its backward and its gradient checks together.
+//!   its backward and its gradient checks together: elementwise arithmetic with broadcasting,
+//!   matmul (and the fused `linear`), reductions, shape moves, softmax, layer norm,
+//!   activations, dropout, losses and fused scaled-dot-product attention.
 //! - [`gradcheck`]: central finite differences, the independent check every op is tested with.
 //!
 //! A training step reads:
@@ -25,6 +27,8 @@ pub mod gradcheck;
 pub mod ops;
 pub mod tape;
 
-// pub use ops::attention::{scaled_dot_product_attention, AttentionMasks};
+pub use ops::attention::{
+    attention_packed, attention_q_kv, attention_qkv, scaled_dot_product_attention, AttentionMasks,
+};
 pub use ops::shape::concat;
 pub use tape::{clear_tape, is_recording, needs_grad, no_grad, tape_len, Gradients, Var};
