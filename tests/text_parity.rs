@@ -115,8 +115,9 @@ fn token_ids_match_for_every_case() {
     let enc = encoder();
     let fx = compact();
     let mut n = 0;
+    // A replacement fixture (HINT_MINILM_FIXTURE) may leave out the tokenizer-only cases.
     for key in ["sentences", "tokenizer_extra_cases"] {
-        for case in fx[key].as_array().expect("case list") {
+        for case in fx[key].as_array().map(Vec::as_slice).unwrap_or(&[]) {
             let text = case["text"].as_str().unwrap();
             let got = enc.tokenizer().encode(text);
             assert_eq!(got.ids, ids(&case["token_ids"]), "token ids of {text:?}");
@@ -134,7 +135,9 @@ fn token_ids_match_for_every_case() {
             n += 1;
         }
     }
-    assert!(n >= 9, "only {n} cases in the fixture");
+    let expected = fx["sentences"].as_array().map_or(0, Vec::len)
+        + fx["tokenizer_extra_cases"].as_array().map_or(0, Vec::len);
+    assert!(n > 0 && n == expected, "{n} of {expected} cases checked");
 }
 
 #[test]
