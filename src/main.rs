@@ -23,6 +23,12 @@ enum Command {
     /// Motion data: inspect datasets, convert between BVH and InterHuman layouts.
     #[command(subcommand)]
     Data(hint::hint::data_cli::DataCommand),
+    /// Train a model (`hint train vae`).
+    #[command(subcommand)]
+    Train(hint::hint::train_vae::TrainCommand),
+    /// Evaluate a model (`hint eval vae`).
+    #[command(subcommand)]
+    Eval(hint::hint::eval_vae::EvalCommand),
 }
 
 fn simd_level() -> &'static str {
@@ -67,6 +73,8 @@ fn run(cli: Cli) -> Result<(), String> {
             Ok(())
         }
         Command::Data(cmd) => hint::hint::data_cli::run(cmd),
+        Command::Train(cmd) => hint::hint::train_vae::run(cmd),
+        Command::Eval(cmd) => hint::hint::eval_vae::run(cmd),
     }
 }
 

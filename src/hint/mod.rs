@@ -3,8 +3,13 @@
 pub mod canonical;
 pub mod data_cli;
 pub mod dataset;
+pub mod eval_vae;
 pub mod features;
+pub mod history_schedule;
 pub mod io;
 pub mod retarget;
 pub mod rotations;
 pub mod skeleton;
+pub mod train_vae;
+pub mod vae;
+pub mod vae_loss;

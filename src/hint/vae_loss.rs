@@ -1,0 +1,154 @@
+//! The motion VAE's loss, Eq. 9 plus DART's temporal consistency ("delta") terms
+//! adapted to the 262-d features (METHOD-NOTES §1.3):
+//!
+//! `L = w_rec · L_rec + β · L_KL + w_cons · L_cons`
+//!
+//! - `L_rec`: Huber (δ = 1, mean over elements) between the predicted and the
+//!   ground-truth future, both in normalised feature space (DART's choice; Eq. 9 leaves
+//!   the norm open). `w_rec = 1`.
+//! - `L_KL`: KL(N(μ, σ²) ‖ N(0, I)), mean over elements; `β = 1e-4` (Table B-3).
+//! - `L_cons`: on the K + 1 frames `[last history frame ; K predicted frames]`,
+//!   de-normalised, the stored velocity channels of frame t must equal the position
+//!   difference `p[t+1] − p[t]` for t = 0..K (so the first term ties the last history
+//!   frame's velocity to the first predicted position: the seam). Measured in metres
+//!   per frame as ½·mean squared error (Huber δ = 1 in its quadratic regime, which is
+//!   where per-frame displacements live), `w_cons = 100` (DART's delta-loss weight).
+//!   For a JMLS window every person's block is checked.
+
+// Joint indices are the natural loop variables here.
+#![allow(clippy::needless_range_loop)]
+
+use crate::autograd::{concat, Var};
+use crate::hint::canonical::{H, K};
+use crate::hint::features::{D, VEL};
+use crate::nn::checkpoint::NormStats;
+use crate::tensor::Tensor;
+use serde::{Deserialize, Serialize};
+
+/// Loss weights (module docs).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LossWeights {
+    /// Reconstruction weight.
+    pub rec: f32,
+    /// β of the KL term.
+    pub kl: f32,
+    /// Weight of the velocity/position consistency term.
+    pub consistency: f32,
+}
+
+impl Default for LossWeights {
+    fn default() -> LossWeights {
+        LossWeights {
+            rec: 1.0,
+            kl: 1e-4,
+            consistency: 100.0,
+        }
+    }
+}
+
+/// The total loss (for backward) and its parts (for logging).
+pub struct VaeLoss {
+    /// Weighted sum, a rank-0 Var.
+    pub total: Var,
+    /// L_rec.
+    pub rec: f32,
+    /// L_KL.
+    pub kl: f32,
+    /// L_cons.
+    pub consistency: f32,
+}
+
+/// Eq. 9 + consistency for `pred`, `target` `[B, K, W]` and `history` `[B, H, W]`
+/// (normalised), `mu`/`logvar` `[B, d_z]`; `stats` are the W-wide normalisation.
+pub fn vae_loss(
+    pred: &Var,
+    target: &Var,
+    history: &Var,
+    mu: &Var,
+    logvar: &Var,
+    stats: &NormStats,
+    w: LossWeights,
+) -> VaeLoss {
+    let rec = pred.huber(target, 1.0);
+    let kl = mu.kl_standard_normal(logvar);
+    let cons = consistency_loss(pred, history, stats);
+    let total = rec
+        .mul_scalar(w.rec)
+        .add(&kl.mul_scalar(w.kl))
+        .add(&cons.mul_scalar(w.consistency));
+    VaeLoss {
+        rec: rec.value().item(),
+        kl: kl.value().item(),
+        consistency: cons.value().item(),
+        total,
+    }
+}
+
+/// `L_cons` (module docs) of normalised `pred` `[B, K, W]` after `history` `[B, H, W]`.
+pub fn consistency_loss(pred: &Var, history: &Var, stats: &NormStats) -> Var {
+    let s = pred.shape().to_vec();
+    let width = s[2];
+    assert!(
+        s.len() == 3 && s[1] == K && width.is_multiple_of(D) && history.shape() == [s[0], H, width],
+        "consistency_loss: pred {s:?} / history {:?} are not [B, {K}, W] / [B, {H}, W]",
+        history.shape()
+    );
+    let (b, persons) = (s[0], width / D);
+    let std = Var::constant(Tensor::from_slice(&stats.std, &[width]));
+    let mean = Var::constant(Tensor::from_slice(&stats.mean, &[width]));
+    let seq = concat(&[&history.narrow(1, H - 1, 1), pred], 1)
+        .mul(&std)
+        .add(&mean)
+        .reshape(&[b, K + 1, persons, D]);
+    let pos = seq.narrow(3, 0, VEL);
+    let vel = seq.narrow(3, VEL, VEL).narrow(1, 0, K);
+    let diff = pos.narrow(1, 1, K).sub(&pos.narrow(1, 0, K));
+    vel.sub(&diff).square().mean().mul_scalar(0.5)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::hint::canonical::person_window;
+    use crate::hint::skeleton::{Pose, J};
+    use glam::Vec3;
+
+    #[test]
+    fn consistent_features_cost_nothing_and_a_broken_seam_costs() {
+        let poses: Vec<Pose> = (0..30)
+            .map(|t| {
+                let mut p = [Vec3::ZERO; J];
+                for j in 0..J {
+                    p[j] = Vec3::new(
+                        0.1 * j as f32 - 1.0,
+                        0.05 * j as f32,
+                        0.03 * t as f32 + 0.01 * (t as f32 * 0.3 + j as f32).sin(),
+                    );
+                }
+                p
+            })
+            .collect();
+        let w = person_window(&poses, &[], 2);
+        let stats = NormStats {
+            mean: vec![0.1; D],
+            std: vec![2.0; D],
+        };
+        let norm = |x: &[f32]| {
+            let mut v = x.to_vec();
+            crate::hint::vae::normalize_rows(&stats, &mut v);
+            v
+        };
+        let h = Var::constant(Tensor::from_vec(norm(w.history()), &[1, H, D]));
+        let f = Var::constant(Tensor::from_vec(norm(w.future()), &[1, K, D]));
+        let c = consistency_loss(&f, &h, &stats).value().item();
+        assert!(c < 1e-10, "consistent window costs {c}");
+        // Move the first predicted frame's pelvis by 0.1 m: the seam term and the
+        // first future velocity each see a 0.1 m error in one channel.
+        let mut fut = w.future().to_vec();
+        fut[0] += 0.1;
+        let f = Var::constant(Tensor::from_vec(norm(&fut), &[1, K, D]));
+        let c = consistency_loss(&f, &h, &stats).value().item();
+        let expect = 0.5 * 2.0 * 0.01 / (K * VEL) as f32;
+        assert!((c - expect).abs() < 1e-3 * expect, "{c} vs {expect}");
+    }
+}
