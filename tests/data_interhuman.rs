@@ -1,7 +1,8 @@
 //! The InterHuman layout on a tiny folder the test writes; npy variants and bad inputs;
 //! an InterHuman folder and a BVH-pair folder as interchangeable sources.
 
-mod common;
+mod data_support;
+use data_support as common;
 
 use hint::hint::data_cli::{run, DataCommand};
 use hint::hint::dataset::{MotionSource, Split};
@@ -243,6 +244,7 @@ fn bvh_pair_folder_and_its_interhuman_conversion_are_interchangeable() {
         input: src.clone(),
         output: out.clone(),
         to: None,
+        describe: None,
     })
     .unwrap();
     let a = MotionSource::open(&src).unwrap();
@@ -262,6 +264,7 @@ fn real_cmu_interaction_converts_to_an_equivalent_interhuman_folder() {
         input: src.clone(),
         output: out.clone(),
         to: None,
+        describe: None,
     })
     .unwrap();
     let n = assert_same_windows(

@@ -44,14 +44,11 @@ impl PairsDescription {
     pub fn detect(root: &Path) -> Result<PairsDescription, String> {
         let desc = root.join(DESCRIPTION_FILE);
         if desc.is_file() {
-            let text = std::fs::read_to_string(&desc)
-                .map_err(|e| format!("{}: cannot read: {e}", desc.display()))?;
-            return serde_json::from_str(&text)
-                .map_err(|e| format!("{}: not a dataset description: {e}", desc.display()));
+            return PairsDescription::read(&desc);
         }
         let tsv = root.join("PAIRS.tsv");
         if tsv.is_file() {
-            return cmu_interaction(root, &tsv);
+            return cmu_interaction(&tsv);
         }
         if root.join("60").is_dir() && root.join("61").is_dir() {
             return Ok(cmu_salsa(root));
@@ -60,6 +57,14 @@ impl PairsDescription {
             "{}: not a BVH-pair folder: no {DESCRIPTION_FILE}, no PAIRS.tsv, no 60/ and 61/ salsa folders",
             root.display()
         ))
+    }
+
+    /// Reads a description file (JSON; the schema is this struct's serde form).
+    pub fn read(path: &Path) -> Result<PairsDescription, String> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| format!("{}: cannot read: {e}", path.display()))?;
+        serde_json::from_str(&text)
+            .map_err(|e| format!("{}: not a dataset description: {e}", path.display()))
     }
 
     /// Loads every take as a [`Scene`] (22 joints, metres, Y-up, each person floored).
@@ -118,7 +123,7 @@ impl PairsDescription {
 
 /// CMU subjects 18↔19, 20↔21, 22↔23 (`PAIRS.tsv`: pair_id, file_A, file_B, description,
 /// frames, fps). The listed fps becomes the conversion's source rate.
-fn cmu_interaction(root: &Path, tsv: &Path) -> Result<PairsDescription, String> {
+fn cmu_interaction(tsv: &Path) -> Result<PairsDescription, String> {
     let text =
         std::fs::read_to_string(tsv).map_err(|e| format!("{}: cannot read: {e}", tsv.display()))?;
     let mut takes = Vec::new();
@@ -167,7 +172,6 @@ fn cmu_interaction(root: &Path, tsv: &Path) -> Result<PairsDescription, String> 
     if takes.is_empty() {
         return Err(format!("{}: no pairs listed", tsv.display()));
     }
-    let _ = root;
     Ok(PairsDescription {
         name: "cmu-interaction".into(),
         conversion: BvhConversion {
