@@ -29,6 +29,8 @@ enum Command {
     /// Evaluate a model (`hint eval vae`).
     #[command(subcommand)]
     Eval(hint::hint::eval_vae::EvalCommand),
+    /// The text encoder (all-MiniLM-L6-v2): fetch its weights, encode captions.
+    Text(hint::hint::text::cli::TextArgs),
 }
 
 fn simd_level() -> &'static str {
@@ -49,6 +51,7 @@ fn simd_level() -> &'static str {
 
 fn run(cli: Cli) -> Result<(), String> {
     match cli.command {
+        Command::Text(args) => hint::hint::text::cli::run(args),
         Command::Info => {
             println!("hint {}", env!("CARGO_PKG_VERSION"));
             let features: Vec<&str> = Vec::new();

@@ -1,9 +1,9 @@
 //! Motion VAE (Stage I): learning, rigid invariance of the canonical encoding,
 //! save/load, bit-for-bit resume. Fixtures are synthetic two-person scenes built here.
 
-mod common;
+mod data_support;
 
-use common::{synthetic_motion, temp_dir, yaw_translate};
+use data_support::{synthetic_motion, temp_dir, yaw_translate};
 use glam::Vec3;
 use hint::autograd::{no_grad, Var};
 use hint::hint::dataset::Clip;

@@ -10,6 +10,7 @@ pub mod io;
 pub mod retarget;
 pub mod rotations;
 pub mod skeleton;
+pub mod text;
 pub mod train_vae;
 pub mod vae;
 pub mod vae_loss;

@@ -121,7 +121,7 @@ pub struct VaeConfig {
 impl VaeConfig {
     /// A named preset: `paper` (Table B-2: d_z 256, C 512, ff 1024, 5 layers, 4 heads,
     /// dropout 0.1), `small` (d_z 128, C 128, ff 256, 3 layers, 4 heads, dropout 0.1:
-    /// 0.95 M parameters for CLS, sized to train on 2 CPU cores in minutes) or `tiny`
+    /// 967,430 parameters for CLS, 1,034,764 for JMLS; sized to train on 2 CPU cores in minutes) or `tiny`
     /// (tests: d_z 16, C 32, ff 64, 1 layer, 2 heads, no dropout).
     pub fn preset(name: &str, latent: LatentSpace) -> Result<VaeConfig, String> {
         let (latent_dim, hidden, ff, layers, heads, dropout) = match name {
@@ -590,10 +590,9 @@ mod tests {
         // The small preset's documented size.
         let small = VaeConfig::preset("small", LatentSpace::Canonical).unwrap();
         let n = MotionVae::new(small, "small", unit_stats(D), 1).num_params();
-        assert!(
-            (900_000..1_000_000).contains(&n),
-            "small CLS has {n} parameters"
-        );
+        // 2 skip transformers of 3 post-norm layers (132,480 each) and one 2C→C skip
+        // projection, plus the frame embedding, tokens, positions and projections.
+        assert_eq!(n, 967_430, "small CLS parameter count");
     }
 
     #[test]
