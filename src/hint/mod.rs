@@ -12,5 +12,7 @@ pub mod rotations;
 pub mod skeleton;
 pub mod text;
 pub mod train_vae;
+pub mod train_vae_cli;
 pub mod vae;
 pub mod vae_loss;
+pub mod vae_window;
