@@ -23,6 +23,8 @@ enum Command {
     /// Motion data: inspect datasets, convert between BVH and InterHuman layouts.
     #[command(subcommand)]
     Data(hint::hint::data_cli::DataCommand),
+    /// The text encoder (all-MiniLM-L6-v2): fetch its weights, encode captions.
+    Text(hint::hint::text::cli::TextArgs),
 }
 
 fn simd_level() -> &'static str {
@@ -43,6 +45,7 @@ fn simd_level() -> &'static str {
 
 fn run(cli: Cli) -> Result<(), String> {
     match cli.command {
+        Command::Text(args) => hint::hint::text::cli::run(args),
         Command::Info => {
             println!("hint {}", env!("CARGO_PKG_VERSION"));
             let features: Vec<&str> = Vec::new();

@@ -8,3 +8,4 @@ pub mod io;
 pub mod retarget;
 pub mod rotations;
 pub mod skeleton;
+pub mod text;
