@@ -25,6 +25,14 @@ enum Command {
     Data(hint::hint::data_cli::DataCommand),
     /// The text encoder (all-MiniLM-L6-v2): fetch its weights, encode captions.
     Text(hint::hint::text::cli::TextArgs),
+    /// Train a model (`hint train vae`, `hint train diffusion`).
+    #[command(subcommand)]
+    Train(hint::hint::train_vae::TrainCommand),
+    /// Evaluate a model (`hint eval vae`).
+    #[command(subcommand)]
+    Eval(hint::hint::eval_vae::EvalCommand),
+    /// Generate N-person motion from text with a trained denoiser and VAE.
+    Generate(hint::hint::generate_cli::GenerateArgs),
 }
 
 fn simd_level() -> &'static str {
@@ -70,6 +78,9 @@ fn run(cli: Cli) -> Result<(), String> {
             Ok(())
         }
         Command::Data(cmd) => hint::hint::data_cli::run(cmd),
+        Command::Train(cmd) => hint::hint::train_vae::run(cmd),
+        Command::Eval(cmd) => hint::hint::eval_vae::run(cmd),
+        Command::Generate(args) => hint::hint::generate_cli::run(args),
     }
 }
 

@@ -334,6 +334,77 @@ impl Denoiser {
     }
 }
 
+/// Architecture name in denoiser checkpoints.
+pub const ARCHITECTURE: &str = "hint-interaction-denoiser";
+/// Weights file inside a denoiser model folder.
+pub const MODEL_FILE: &str = "denoiser.safetensors";
+
+/// What a denoiser folder records besides the weights: the sizes and the VAE it was
+/// trained with (its folder, so generation finds the decoder).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct DenoiserMeta {
+    /// Sizes and switches.
+    pub config: DenoiserConfig,
+    /// The Stage I model folder.
+    pub vae: String,
+}
+
+impl Denoiser {
+    /// Saves weights and [`DenoiserMeta`] into `dir` (`denoiser.safetensors`, atomically,
+    /// plus a readable `config.json`).
+    pub fn save(&self, dir: &std::path::Path, preset: &str, vae: &str) -> Result<(), String> {
+        use crate::nn::checkpoint::{save_model, ModelConfig};
+        std::fs::create_dir_all(dir)
+            .map_err(|e| format!("{}: cannot create: {e}", dir.display()))?;
+        let meta = DenoiserMeta {
+            config: self.config,
+            vae: vae.to_string(),
+        };
+        let config = ModelConfig {
+            architecture: ARCHITECTURE.into(),
+            preset: preset.into(),
+            hyperparameters: serde_json::to_value(&meta).map_err(|e| e.to_string())?,
+            normalisation: Default::default(),
+        };
+        let params = crate::nn::module::named_params(self, "");
+        save_model(
+            &dir.join(MODEL_FILE),
+            &crate::nn::module::snapshot(&params),
+            &config,
+        )
+        .map_err(|e| e.to_string())?;
+        let json = serde_json::to_string_pretty(&config).map_err(|e| e.to_string())?;
+        crate::hint::io::write_atomic(&dir.join("config.json"), json.as_bytes())
+    }
+
+    /// Loads a folder written by [`Denoiser::save`]; returns the model and its metadata.
+    pub fn load(dir: &std::path::Path) -> Result<(Denoiser, DenoiserMeta), String> {
+        let path = dir.join(MODEL_FILE);
+        if !path.is_file() {
+            return Err(format!(
+                "{}: no denoiser here (train one with `hint train diffusion`)",
+                path.display()
+            ));
+        }
+        let ck = crate::nn::checkpoint::load(&path).map_err(|e| e.to_string())?;
+        if ck.config.architecture != ARCHITECTURE {
+            return Err(format!(
+                "{}: architecture {:?} is not {ARCHITECTURE:?}",
+                path.display(),
+                ck.config.architecture
+            ));
+        }
+        let meta: DenoiserMeta = serde_json::from_value(ck.config.hyperparameters.clone())
+            .map_err(|e| format!("{}: bad denoiser config: {e}", path.display()))?;
+        let m = Denoiser::new(meta.config, 0);
+        let params = crate::nn::module::named_params(&m, "");
+        ck.expect_params(&crate::nn::module::shapes(&params))
+            .map_err(|e| e.to_string())?;
+        crate::nn::module::assign(&params, &ck.params);
+        Ok((m, meta))
+    }
+}
+
 /// Builds a plain tensor `x_t` batch helper: the rows of `v` stacked `[B, d_z]`.
 pub fn latent_batch(rows: &[Vec<f32>], latent_dim: usize) -> Tensor {
     let mut v = Vec::with_capacity(rows.len() * latent_dim);

@@ -1,0 +1,387 @@
+//! N-person autoregressive generation (paper §3.1, §3.5, B.4; DART's rollout,
+//! METHOD-NOTES §2.4): the streaming [`Generator`].
+//!
+//! Each window, for every person i at once (one batch of N rows):
+//! 1. conditions: i's normalised history in its own frame; every partner j's history
+//!    moved into i's frame with (R^{i←j}, T^{i←j}) (Eq. 4, 6); the current text segment's
+//!    word tokens and command token; the window's index inside the segment and the
+//!    segment's T_N;
+//! 2. the sampler runs S reverse steps from noise (classifier-free guidance batches the
+//!    conditional and text-free rows in one pass), x̂₀ · latent std → the frozen decoder →
+//!    K normalised future frames;
+//! 3. world output: the future positions through i's inverse canonical transform;
+//! 4. next history: the last H frames of `[history ; future]` re-canonicalised at their
+//!    first frame ([`next_history`]), the world transform composed.
+//!
+//! A new text can be set at any window boundary ([`Generator::set_text`]): its window
+//! index restarts at 0 with its own T_N (the paper's continuously updated guidance).
+
+use crate::autograd::{no_grad, Var};
+use crate::hint::canonical::{Rigid, H, K};
+use crate::hint::conditions::{PersonConditions, TextCondition, WindowConditions};
+use crate::hint::denoiser::Denoiser;
+use crate::hint::diffusion::{guided, Diffusion, Sampler};
+use crate::hint::features::{features_in_frame, D};
+use crate::hint::history_schedule::next_history;
+use crate::hint::rotations::motion_rotations_6d;
+use crate::hint::skeleton::{Pose, J, PARENTS, REST_DIRECTIONS};
+use crate::nn::module::Ctx;
+use crate::tensor::{SeededRng, Tensor};
+use glam::{Mat3, Vec3};
+use std::sync::Arc;
+
+/// What the generator needs of the frozen Stage I model (implemented by the motion VAE).
+/// Layouts: `z` `[B, d_z]` (unscaled), `history` `[B, H, D]` and `future` `[B, K, D]`
+/// normalised, each person in its own canonical frame.
+pub trait MotionCodec {
+    /// d_z.
+    fn latent_dim(&self) -> usize;
+    /// The scale the denoiser's latents are divided by.
+    fn latent_std(&self) -> f32;
+    /// `(μ, log σ²)` of the future given the history.
+    fn encode(&self, ctx: &Ctx, history: &Var, future: &Var) -> (Var, Var);
+    /// The normalised future from a latent and the history.
+    fn decode(&self, ctx: &Ctx, z: &Var, history: &Var) -> Var;
+    /// Per-channel `(mean, std)` of the D-wide frames.
+    fn stats(&self) -> (&[f32], &[f32]);
+}
+
+/// Normalises `[T, D]` rows in place.
+pub fn normalize(codec: &dyn MotionCodec, x: &mut [f32]) {
+    let (m, s) = codec.stats();
+    for row in x.chunks_exact_mut(D) {
+        for c in 0..D {
+            row[c] = (row[c] - m[c]) / s[c];
+        }
+    }
+}
+
+/// De-normalises `[T, D]` rows in place.
+pub fn denormalize(codec: &dyn MotionCodec, x: &mut [f32]) {
+    let (m, s) = codec.stats();
+    for row in x.chunks_exact_mut(D) {
+        for c in 0..D {
+            row[c] = row[c] * s[c] + m[c];
+        }
+    }
+}
+
+/// Sampling settings.
+#[derive(Clone, Copy, Debug)]
+pub struct SampleOptions {
+    /// Reverse-process sampler.
+    pub sampler: Sampler,
+    /// Classifier-free guidance weight (1 = no guidance, no doubled batch).
+    pub guidance: f32,
+}
+
+impl Default for SampleOptions {
+    fn default() -> Self {
+        SampleOptions {
+            sampler: Sampler::Ancestral,
+            guidance: crate::hint::diffusion::DEFAULT_GUIDANCE,
+        }
+    }
+}
+
+/// Samples scaled-back latents `[B, d_z]` (ready for the decoder) for condition rows.
+pub fn sample_latents(
+    denoiser: &Denoiser,
+    diffusion: &Diffusion,
+    conds: &WindowConditions,
+    opts: SampleOptions,
+    latent_std: f32,
+    rng: &mut SeededRng,
+) -> Tensor {
+    let b = conds.rows();
+    let dz = denoiser.config.latent_dim;
+    let cfg = opts.guidance != 1.0;
+    let both = if cfg {
+        conds.with_unconditional()
+    } else {
+        conds.clone()
+    };
+    let ctx = Ctx::eval();
+    let x = no_grad(|| {
+        diffusion.sample(opts.sampler, b, dz, rng, |x, t| {
+            let input = if cfg {
+                Tensor::from_vec([x.data(), x.data()].concat(), &[2 * b, dz])
+            } else {
+                x.clone()
+            };
+            let steps = vec![t; input.shape()[0]];
+            let out = denoiser.forward(&ctx, &Var::constant(input), &steps, &both);
+            let out = out.value();
+            if cfg {
+                guided(&out, opts.guidance)
+            } else {
+                (*out).clone()
+            }
+        })
+    });
+    let v: Vec<f32> = x.data().iter().map(|&z| z * latent_std).collect();
+    Tensor::from_vec(v, &[b, dz])
+}
+
+/// One person's rolling state.
+#[derive(Clone, Debug)]
+struct PersonState {
+    /// `[H, D]` normalised history in the person's current canonical frame.
+    history: Vec<f32>,
+    /// World → the current canonical frame.
+    transform: Rigid,
+}
+
+/// One generated window: K world-space frames per person.
+#[derive(Clone, Debug)]
+pub struct GeneratedWindow {
+    /// `poses[i]` = person i's K frames.
+    pub poses: Vec<Vec<Pose>>,
+    /// Index of the window inside its text segment.
+    pub seq_index: usize,
+    /// Which text segment (0-based, counting [`Generator::set_text`] calls).
+    pub segment: usize,
+}
+
+/// The streaming generator (module docs).
+pub struct Generator<'a> {
+    denoiser: &'a Denoiser,
+    codec: &'a dyn MotionCodec,
+    diffusion: Diffusion,
+    opts: SampleOptions,
+    persons: Vec<PersonState>,
+    initial: Vec<Vec<Pose>>,
+    text: Arc<TextCondition>,
+    total_frames: usize,
+    seq_index: usize,
+    segment: usize,
+    rng: SeededRng,
+}
+
+impl<'a> Generator<'a> {
+    /// Starts from each person's `H + 1` world-space history poses (the extra frame gives
+    /// the last history frame its velocity), a first text and its T_N.
+    pub fn new(
+        denoiser: &'a Denoiser,
+        codec: &'a dyn MotionCodec,
+        history: &[Vec<Pose>],
+        text: Arc<TextCondition>,
+        total_frames: usize,
+        opts: SampleOptions,
+        seed: u64,
+    ) -> Result<Generator<'a>, String> {
+        if history.len() < 2 || history.len() > denoiser.config.max_partners + 1 {
+            return Err(format!(
+                "{} persons: this model handles 2 to {}",
+                history.len(),
+                denoiser.config.max_partners + 1
+            ));
+        }
+        let persons = history
+            .iter()
+            .enumerate()
+            .map(|(i, poses)| {
+                if poses.len() < H + 1 {
+                    return Err(format!(
+                        "person {}: the history needs {} frames, got {}",
+                        i + 1,
+                        H + 1,
+                        poses.len()
+                    ));
+                }
+                let poses = &poses[poses.len() - (H + 1)..];
+                let transform = Rigid::canonical(&poses[0]);
+                let canon = transform.apply_poses(poses);
+                let mut f = features_in_frame(&canon, &motion_rotations_6d(&canon));
+                normalize(codec, &mut f);
+                Ok(PersonState {
+                    history: f,
+                    transform,
+                })
+            })
+            .collect::<Result<Vec<_>, String>>()?;
+        Ok(Generator {
+            denoiser,
+            codec,
+            diffusion: Diffusion::cosine(denoiser.config.diffusion_steps),
+            opts,
+            persons,
+            initial: history
+                .iter()
+                .map(|p| p[p.len() - H - 1..p.len() - 1].to_vec())
+                .collect(),
+            text,
+            total_frames,
+            seq_index: 0,
+            segment: 0,
+            rng: SeededRng::new(seed),
+        })
+    }
+
+    /// The H history frames each person starts from (world space), for output.
+    pub fn initial_frames(&self) -> &[Vec<Pose>] {
+        &self.initial
+    }
+
+    /// Number of persons N.
+    pub fn persons(&self) -> usize {
+        self.persons.len()
+    }
+
+    /// Switches to a new text segment at this window boundary, with its own T_N.
+    pub fn set_text(&mut self, text: Arc<TextCondition>, total_frames: usize) {
+        self.text = text;
+        self.total_frames = total_frames;
+        self.seq_index = 0;
+        self.segment += 1;
+    }
+
+    /// The condition rows of the current window (one per person).
+    pub fn conditions(&self) -> Vec<PersonConditions> {
+        let n = self.persons.len();
+        let denorm: Vec<Vec<f32>> = self
+            .persons
+            .iter()
+            .map(|p| {
+                let mut h = p.history.clone();
+                denormalize(self.codec, &mut h);
+                h
+            })
+            .collect();
+        (0..n)
+            .map(|i| {
+                let partners = (0..n)
+                    .filter(|&j| j != i)
+                    .map(|j| {
+                        let rel =
+                            Rigid::relative(&self.persons[i].transform, &self.persons[j].transform);
+                        let mut h = denorm[j].clone();
+                        rel.apply_features(&mut h);
+                        normalize(self.codec, &mut h);
+                        (h, rel.to_condition())
+                    })
+                    .collect();
+                PersonConditions {
+                    history: self.persons[i].history.clone(),
+                    partners,
+                    text: self.text.clone(),
+                    text_dropped: false,
+                    seq_index: self.seq_index,
+                    total_frames: self.total_frames,
+                }
+            })
+            .collect()
+    }
+
+    /// Generates the next K frames of every person.
+    pub fn next_window(&mut self) -> GeneratedWindow {
+        let n = self.persons.len();
+        let conds =
+            WindowConditions::build(&self.conditions(), self.denoiser.config.max_partners, None);
+        let z = sample_latents(
+            self.denoiser,
+            &self.diffusion,
+            &conds,
+            self.opts,
+            self.codec.latent_std(),
+            &mut self.rng,
+        );
+        let future = no_grad(|| {
+            self.codec
+                .decode(
+                    &Ctx::eval(),
+                    &Var::constant(z),
+                    &Var::constant(conds.history.clone()),
+                )
+                .value()
+                .data()
+                .to_vec()
+        });
+        let mut poses = Vec::with_capacity(n);
+        for (i, p) in self.persons.iter_mut().enumerate() {
+            let mut hist = p.history.clone();
+            denormalize(self.codec, &mut hist);
+            let mut fut = future[i * K * D..(i + 1) * K * D].to_vec();
+            denormalize(self.codec, &mut fut);
+            let back = p.transform.inverse();
+            poses.push(
+                fut.chunks_exact(D)
+                    .map(|row| {
+                        let mut pose = [Vec3::ZERO; J];
+                        for (j, q) in pose.iter_mut().enumerate() {
+                            *q = back.apply(Vec3::from_slice(&row[j * 3..j * 3 + 3]));
+                        }
+                        pose
+                    })
+                    .collect(),
+            );
+            let (rel, mut next) = next_history(&hist, &fut, D);
+            normalize(self.codec, &mut next);
+            p.history = next;
+            p.transform = rel.compose(&p.transform);
+        }
+        let out = GeneratedWindow {
+            poses,
+            seq_index: self.seq_index,
+            segment: self.segment,
+        };
+        self.seq_index += 1;
+        out
+    }
+}
+
+/// Bone lengths (metres) from each joint's parent for the standing rest pose.
+const REST_BONES: [f32; J] = [
+    0.0, 0.1, 0.1, 0.12, 0.38, 0.38, 0.14, 0.4, 0.4, 0.06, 0.12, 0.12, 0.2, 0.1, 0.1, 0.1, 0.13,
+    0.13, 0.26, 0.26, 0.25, 0.25,
+];
+
+/// A standing rest pose facing +Z, feet on the floor.
+pub fn rest_pose() -> Pose {
+    let mut p = [Vec3::ZERO; J];
+    for j in 1..J {
+        let d = Vec3::from_array(REST_DIRECTIONS[j]);
+        p[j] = p[PARENTS[j] as usize] + d * REST_BONES[j];
+    }
+    let floor = p.iter().map(|v| v.y).fold(f32::INFINITY, f32::min);
+    p.map(|v| v - Vec3::Y * floor)
+}
+
+/// `n` persons standing still for `H + 1` frames on a circle of radius `radius`, each
+/// facing the centre (two persons face each other `2·radius` apart).
+pub fn rest_histories(n: usize, radius: f32) -> Vec<Vec<Pose>> {
+    let base = rest_pose();
+    (0..n)
+        .map(|i| {
+            let a = std::f32::consts::TAU * i as f32 / n as f32;
+            let pos = Vec3::new(radius * a.sin(), 0.0, radius * a.cos());
+            // Face the centre: rotate +Z onto −pos.
+            let yaw = (-pos.x).atan2(-pos.z);
+            let r = Mat3::from_rotation_y(yaw);
+            let pose = base.map(|v| r * v + pos);
+            vec![pose; H + 1]
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::hint::features::facing;
+
+    #[test]
+    fn rest_histories_face_the_centre() {
+        for n in [2, 3, 4] {
+            let h = rest_histories(n, 0.8);
+            assert_eq!(h.len(), n);
+            for p in &h {
+                assert_eq!(p.len(), H + 1);
+                let f = facing(&p[0]);
+                let to_centre = Vec3::new(-p[0][0].x, 0.0, -p[0][0].z).normalize();
+                assert!(f.normalize().dot(to_centre) > 0.99, "{f:?} {to_centre:?}");
+                let low = p[0].iter().map(|v| v.y).fold(f32::INFINITY, f32::min);
+                assert!(low.abs() < 1e-6);
+            }
+        }
+    }
+}
