@@ -23,7 +23,9 @@ enum Command {
     /// Motion data: inspect datasets, convert between BVH and InterHuman layouts.
     #[command(subcommand)]
     Data(hint::hint::data_cli::DataCommand),
-    /// Train a model (`hint train vae`).
+    /// The text encoder (all-MiniLM-L6-v2): fetch its weights, encode captions.
+    Text(hint::hint::text::cli::TextArgs),
+    /// Train a model (`hint train vae`, `hint train diffusion`).
     #[command(subcommand)]
     Train(hint::hint::train_vae::TrainCommand),
     /// Evaluate a model (`hint eval vae`).
@@ -31,6 +33,8 @@ enum Command {
     Eval(hint::hint::eval_vae::EvalCommand),
     /// The text encoder (all-MiniLM-L6-v2): fetch its weights, encode captions.
     Text(hint::hint::text::cli::TextArgs),
+    /// Generate N-person motion from text with a trained denoiser and VAE.
+    Generate(hint::hint::generate_cli::GenerateArgs),
 }
 
 fn simd_level() -> &'static str {
@@ -78,6 +82,7 @@ fn run(cli: Cli) -> Result<(), String> {
         Command::Data(cmd) => hint::hint::data_cli::run(cmd),
         Command::Train(cmd) => hint::hint::train_vae::run(cmd),
         Command::Eval(cmd) => hint::hint::eval_vae::run(cmd),
+        Command::Generate(args) => hint::hint::generate_cli::run(args),
     }
 }
 

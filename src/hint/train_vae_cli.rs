@@ -12,11 +12,14 @@ use std::path::PathBuf;
 pub enum TrainCommand {
     /// Train the motion VAE (Stage I): CLS (`--latent canonical`) or the JMLS baseline.
     Vae(TrainVaeArgs),
+    /// Train the interaction-aware denoiser (Stage II) on a frozen VAE.
+    Diffusion(crate::hint::train_diffusion_cli::TrainDiffusionArgs),
 }
 
 /// Runs a `hint train` command.
 pub fn run(cmd: TrainCommand) -> Result<(), String> {
     match cmd {
+        TrainCommand::Diffusion(a) => crate::hint::train_diffusion_cli::run(a),
         TrainCommand::Vae(a) => {
             let datasets = load_datasets(&a.data)?;
             let opts = a.options()?;
