@@ -31,8 +31,6 @@ enum Command {
     /// Evaluate a model (`hint eval vae`).
     #[command(subcommand)]
     Eval(hint::hint::eval_vae::EvalCommand),
-    /// The text encoder (all-MiniLM-L6-v2): fetch its weights, encode captions.
-    Text(hint::hint::text::cli::TextArgs),
     /// Generate N-person motion from text with a trained denoiser and VAE.
     Generate(hint::hint::generate_cli::GenerateArgs),
 }
