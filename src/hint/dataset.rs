@@ -247,21 +247,7 @@ impl NormStats {
                 }
             }
         }
-        let n = n.max(1) as f64;
-        let mean: Vec<f32> = sum.iter().map(|s| (s / n) as f32).collect();
-        let std = sum
-            .iter()
-            .zip(&sq)
-            .map(|(s, q)| {
-                let m = s / n;
-                let v = ((q / n) - m * m).max(0.0).sqrt() as f32;
-                if v < 1e-4 {
-                    1.0
-                } else {
-                    v
-                }
-            })
-            .collect();
+        let (mean, std) = mean_std(&sum, &sq, n);
         NormStats { mean, std }
     }
 
@@ -356,6 +342,42 @@ pub fn batch(windows: &[(SceneWindow, String)], stats: &NormStats) -> WindowBatc
     }
 }
 
+/// Per-channel mean and std from f64 sums and sums of squares over `n` rows; a
+/// constant channel (std < 1e-4) gets std 1 so that normalising it cannot blow up.
+/// Shared by [`NormStats::compute`] and the VAE's window statistics.
+pub(crate) fn mean_std(sum: &[f64], sq: &[f64], n: usize) -> (Vec<f32>, Vec<f32>) {
+    let n = n.max(1) as f64;
+    let mean = sum.iter().map(|s| (s / n) as f32).collect();
+    let std = sum
+        .iter()
+        .zip(sq)
+        .map(|(s, q)| {
+            let m = s / n;
+            let v = ((q / n) - m * m).max(0.0).sqrt() as f32;
+            if v < 1e-4 {
+                1.0
+            } else {
+                v
+            }
+        })
+        .collect();
+    (mean, std)
+}
+
+/// `(clip, first window index)` of every run of `run_len` consecutive windows that fits
+/// in `clips`; empty when no clip is long enough. Shared by [`WindowSampler`] and the
+/// VAE trainer's run sampler.
+pub(crate) fn run_starts(clips: &[Clip], run_len: usize) -> Vec<(usize, usize)> {
+    clips
+        .iter()
+        .enumerate()
+        .flat_map(|(c, clip)| {
+            let w = clip.window_starts().len();
+            (0..(w + 1).saturating_sub(run_len)).map(move |s| (c, s))
+        })
+        .collect()
+}
+
 /// Samples runs of `run_len` consecutive windows (window w + 1 starts K frames after
 /// window w, so its history is the end of window w), for scheduled-history training.
 /// Each run picks a clip (uniformly over runs that fit), an offset, the mirror
@@ -380,14 +402,7 @@ impl WindowSampler {
         seed: u64,
     ) -> Result<WindowSampler, String> {
         let run_len = run_len.max(1);
-        let runs: Vec<(usize, usize)> = clips
-            .iter()
-            .enumerate()
-            .flat_map(|(c, clip)| {
-                let w = clip.window_starts().len();
-                (0..(w + 1).saturating_sub(run_len)).map(move |s| (c, s))
-            })
-            .collect();
+        let runs = run_starts(&clips, run_len);
         if runs.is_empty() {
             return Err(format!(
                 "no clip is long enough for {run_len} consecutive windows ({} frames each)",

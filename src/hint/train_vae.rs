@@ -150,14 +150,7 @@ struct RunSampler {
 
 impl RunSampler {
     fn new(clips: Vec<Clip>, run_len: usize) -> Result<RunSampler, String> {
-        let runs: Vec<(usize, usize)> = clips
-            .iter()
-            .enumerate()
-            .flat_map(|(c, clip)| {
-                let w = clip.window_starts().len();
-                (0..(w + 1).saturating_sub(run_len)).map(move |s| (c, s))
-            })
-            .collect();
+        let runs = crate::hint::dataset::run_starts(&clips, run_len);
         if runs.is_empty() {
             return Err(format!(
                 "no training clip is long enough for {run_len} consecutive windows ({} frames)",

@@ -113,21 +113,7 @@ pub fn window_stats(clips: &[Clip], latent: LatentSpace) -> NormStats {
             }
         }
     }
-    let n = n.max(1) as f64;
-    let mean = sum.iter().map(|s| (s / n) as f32).collect();
-    let std = sum
-        .iter()
-        .zip(&sq)
-        .map(|(s, q)| {
-            let m = s / n;
-            let v = ((q / n) - m * m).max(0.0).sqrt() as f32;
-            if v < 1e-4 {
-                1.0
-            } else {
-                v
-            }
-        })
-        .collect();
+    let (mean, std) = crate::hint::dataset::mean_std(&sum, &sq, n);
     NormStats { mean, std }
 }
 
