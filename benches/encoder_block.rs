@@ -6,11 +6,11 @@
 //!
 //! Run: `cargo bench --bench encoder_block` (threads: `HINT_THREADS`, default 2).
 
+mod common;
 #[path = "../tests/autograd_support/encoder_block.rs"]
 mod encoder_block;
 
-use std::time::Instant;
-
+use common::{cpu_ms, median, min, samples_ms};
 use encoder_block::EncoderBlock;
 use hint::autograd::{attention_qkv, no_grad, AttentionMasks, Var};
 use hint::tensor::Tensor;
@@ -19,45 +19,9 @@ const B: usize = 64;
 const T: usize = 24;
 const P: f32 = 0.1;
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[v.len() / 2]
-}
-
-/// Wall times in ms of `f` over `reps` runs after `warm` warm-up runs.
-fn samples_ms(warm: usize, reps: usize, mut f: impl FnMut()) -> Vec<f64> {
-    for _ in 0..warm {
-        f();
-    }
-    (0..reps)
-        .map(|_| {
-            let t0 = Instant::now();
-            f();
-            t0.elapsed().as_secs_f64() * 1e3
-        })
-        .collect()
-}
-
 /// Median wall time in ms of `f` over `reps` runs after `warm` warm-up runs.
 fn time_ms(warm: usize, reps: usize, f: impl FnMut()) -> f64 {
     median(samples_ms(warm, reps, f))
-}
-
-/// CPU time this process's threads have run so far, in ms: the sum over
-/// `/proc/self/task/*/schedstat` (nanoseconds; `None` off Linux). On a shared, busy
-/// machine wall time includes waiting for other processes, CPU time does not (it does
-/// include rayon workers spinning briefly while they wait for work).
-fn cpu_ms() -> Option<f64> {
-    let mut ns = 0u64;
-    for task in std::fs::read_dir("/proc/self/task").ok()? {
-        let stat = std::fs::read_to_string(task.ok()?.path().join("schedstat")).ok()?;
-        ns += stat.split_whitespace().next()?.parse::<u64>().ok()?;
-    }
-    Some(ns as f64 / 1e6)
-}
-
-fn min(v: &[f64]) -> f64 {
-    v.iter().copied().fold(f64::INFINITY, f64::min)
 }
 
 /// Median wall ms and mean CPU ms (all threads) of `op`'s forward + backward on fresh
@@ -225,14 +189,7 @@ fn run(d: usize, heads: usize, ff: usize, torch: &str, torch_fwd: &str, steps: u
 }
 
 fn main() {
-    let threads = std::env::var("HINT_THREADS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(2);
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(threads)
-        .build()
-        .expect("thread pool");
+    let (threads, pool) = common::pool("HINT_THREADS");
     println!("encoder_block bench, {threads} rayon threads (PyTorch figures: 2 threads, PERF-BASELINES.md)");
     pool.install(|| {
         run(512, 4, 1024, "114–126", "23–25", 15);

@@ -8,6 +8,8 @@
 //! this machine for a side-by-side ratio, and the matrixmultiply+rayon and MKL
 //! figures PERF-BASELINES recorded on the reference machine.
 
+mod common;
+
 use hint::tensor::gemm::{gemm, Transpose};
 use hint::tensor::SeededRng;
 use std::hint::black_box;
@@ -69,9 +71,7 @@ fn median_secs(mut f: impl FnMut()) -> (f64, f64) {
         wall.push(t.elapsed().as_secs_f64() / reps as f64);
         cpu.push((process_cpu_secs() - c) / reps as f64);
     }
-    wall.sort_by(|a, b| a.total_cmp(b));
-    cpu.sort_by(|a, b| a.total_cmp(b));
-    (wall[wall.len() / 2], cpu[cpu.len() / 2])
+    (common::median(wall), common::median(cpu))
 }
 
 /// This machine's fp32 FMA peak over the pool, in GFLOP/s: every worker runs
@@ -189,14 +189,7 @@ fn run() {
 }
 
 fn main() {
-    let threads = std::env::var("HINT_THREADS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(2);
     // Enter the pool once: every split GEMM below runs on warm workers.
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(threads)
-        .build()
-        .expect("cannot start the rayon pool");
+    let (_, pool) = common::pool("HINT_THREADS");
     pool.install(run);
 }

@@ -3,7 +3,7 @@
 //! Run: `cargo bench --bench text_encoder` (weights from `HINT_TEXT_ENCODER` or the cache,
 //! fetched on first use). Prints the median and the fastest of timed repeats after warm-up.
 
-use std::time::Instant;
+mod common;
 
 use hint::hint::text::TextEncoder;
 use hint::tensor::gemm::{gemm, Transpose};
@@ -27,49 +27,24 @@ fn matmul_floor(rows: usize, layers: usize, d: usize, f: usize) -> impl FnMut() 
     }
 }
 
-/// Nanoseconds all threads of this process have run, from `/proc/self/task/*/schedstat`
-/// (first field); `None` where that file does not exist. On a shared machine this is steadier
-/// than wall time: waiting for a core does not count.
-fn cpu_ns() -> Option<u64> {
-    let mut total = 0u64;
-    for task in std::fs::read_dir("/proc/self/task").ok()? {
-        let stat = std::fs::read_to_string(task.ok()?.path().join("schedstat")).ok()?;
-        total += stat.split_whitespace().next()?.parse::<u64>().ok()?;
-    }
-    Some(total)
-}
-
 /// Timings of `reps` calls of `f` after `warm` untimed ones: (median wall ms, fastest wall ms,
 /// mean CPU ms over all threads, or NaN where unavailable).
 fn time_ms(warm: usize, reps: usize, mut f: impl FnMut()) -> (f64, f64, f64) {
     for _ in 0..warm {
         f();
     }
-    let cpu0 = cpu_ns();
-    let mut t: Vec<f64> = (0..reps)
-        .map(|_| {
-            let s = Instant::now();
-            f();
-            s.elapsed().as_secs_f64() * 1e3
-        })
-        .collect();
-    let cpu = match (cpu0, cpu_ns()) {
+    let cpu0 = common::cpu_ns();
+    let t = common::samples_ms(0, reps, f);
+    let cpu = match (cpu0, common::cpu_ns()) {
         (Some(a), Some(b)) => (b - a) as f64 / 1e6 / reps as f64,
         _ => f64::NAN,
     };
-    t.sort_by(|a, b| a.total_cmp(b));
-    (t[t.len() / 2], t[0], cpu)
+    let fastest = common::min(&t);
+    (common::median(t), fastest, cpu)
 }
 
 fn main() {
-    let threads = std::env::var("HINT_BENCH_THREADS")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(2);
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(threads)
-        .build()
-        .expect("a rayon pool");
+    let (threads, pool) = common::pool("HINT_BENCH_THREADS");
     // Enter the pool once: every GEMM split and attention task then runs on warm workers.
     pool.install(|| {
         let enc = match TextEncoder::open(None) {

@@ -16,32 +16,18 @@ use hint::nn::checkpoint::NormStats;
 use hint::nn::module::{adamw_step, named_params, take_grads, Ctx};
 use hint::nn::optim::{clip_grad_norm_named, AdamW, AdamWConfig};
 use hint::tensor::Tensor;
-use std::time::Instant;
 
-fn time_ms(warm: usize, reps: usize, mut f: impl FnMut()) -> (f64, f64) {
-    for _ in 0..warm {
-        f();
-    }
-    let mut v: Vec<f64> = (0..reps)
-        .map(|_| {
-            let t0 = Instant::now();
-            f();
-            t0.elapsed().as_secs_f64() * 1e3
-        })
-        .collect();
-    v.sort_by(|a, b| a.total_cmp(b));
-    (v[v.len() / 2], v[0])
+mod common;
+
+/// `(median, minimum)` wall ms of `f` over `reps` runs after `warm` warm-up runs.
+fn time_ms(warm: usize, reps: usize, f: impl FnMut()) -> (f64, f64) {
+    let v = common::samples_ms(warm, reps, f);
+    let fastest = common::min(&v);
+    (common::median(v), fastest)
 }
 
 fn main() {
-    let threads: usize = std::env::var("HINT_THREADS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(2);
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(threads)
-        .build()
-        .expect("thread pool");
+    let (threads, pool) = common::pool("HINT_THREADS");
     pool.install(|| {
         println!("motion VAE (CLS, H=4, K=16, W=262), {threads} threads; median / min");
         for (preset, reps) in [("small", 10), ("paper", 3)] {
