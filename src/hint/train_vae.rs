@@ -277,7 +277,14 @@ pub fn train(opts: &TrainOptions, datasets: &[DataSplits]) -> Result<TrainReport
     };
     let sched = HistorySchedule::dart_vae(opts.steps);
     let mut rng = SeededRng::from_state(state.rng_state);
-    let mut ema = state.ema.take().expect("the trainer keeps an EMA");
+    // A fresh run always has an EMA; a resumed checkpoint written by another trainer
+    // (or edited) may not, and that is the user's file, so it is an error, not a panic.
+    let mut ema = state.ema.take().ok_or_else(|| {
+        format!(
+            "{}: training checkpoint has no EMA weights (was it written by `hint train vae`?)",
+            opts.out.join(TRAIN_FILE).display()
+        )
+    })?;
     let width = opts.config.feature_dim;
     let bar = progress_bar(opts, state.step);
     let mut log = std::fs::OpenOptions::new()
