@@ -66,7 +66,9 @@ fn separate(q: &Var, k: &Var, v: &Var, d: Dims, masks: AttentionMasks, p: f32, s
     Var::from_op(y, &[q, k, v], move |g| {
         let mut bufs = backward_core([&qv, &kv, &vv], ops, [0, 1, 2], &d, &probs, &g, p, seed);
         let (dv, dk, dq) = (bufs.pop(), bufs.pop(), bufs.pop());
-        let (dq, dk, dv) = (dq.expect("dq"), dk.expect("dk"), dv.expect("dv"));
+        // backward_core returns one gradient per distinct input slot: 3 for [0, 1, 2].
+        let why = "backward_core returns one gradient per input slot";
+        let (dq, dk, dv) = (dq.expect(why), dk.expect(why), dv.expect(why));
         vec![
             wants[0].then(|| Tensor::from_vec(dq, &q_shape)),
             wants[1].then(|| Tensor::from_vec(dk, &k_shape)),
@@ -227,7 +229,9 @@ pub fn attention_q_kv(
     let wants = [q.requires_grad(), kv.requires_grad()];
     Var::from_op(y, &[q, kv], move |g| {
         let mut bufs = backward_core([&qv, &kvv, &kvv], ops, [0, 1, 1], &d, &probs, &g, p, seed);
-        let (dkv, dq) = (bufs.pop().expect("dkv"), bufs.pop().expect("dq"));
+        // Slots [0, 1, 1]: k and v share slot 1, so there are two gradients, dq and dkv.
+        let why = "backward_core returns one gradient per input slot";
+        let (dkv, dq) = (bufs.pop().expect(why), bufs.pop().expect(why));
         vec![
             wants[0].then(|| Tensor::from_vec(dq, qv.shape())),
             wants[1].then(|| Tensor::from_vec(dkv, kvv.shape())),
