@@ -150,14 +150,7 @@ struct RunSampler {
 
 impl RunSampler {
     fn new(clips: Vec<Clip>, run_len: usize) -> Result<RunSampler, String> {
-        let runs: Vec<(usize, usize)> = clips
-            .iter()
-            .enumerate()
-            .flat_map(|(c, clip)| {
-                let w = clip.window_starts().len();
-                (0..(w + 1).saturating_sub(run_len)).map(move |s| (c, s))
-            })
-            .collect();
+        let runs = crate::hint::dataset::run_starts(&clips, run_len);
         if runs.is_empty() {
             return Err(format!(
                 "no training clip is long enough for {run_len} consecutive windows ({} frames)",
@@ -284,7 +277,14 @@ pub fn train(opts: &TrainOptions, datasets: &[DataSplits]) -> Result<TrainReport
     };
     let sched = HistorySchedule::dart_vae(opts.steps);
     let mut rng = SeededRng::from_state(state.rng_state);
-    let mut ema = state.ema.take().expect("the trainer keeps an EMA");
+    // A fresh run always has an EMA; a resumed checkpoint written by another trainer
+    // (or edited) may not, and that is the user's file, so it is an error, not a panic.
+    let mut ema = state.ema.take().ok_or_else(|| {
+        format!(
+            "{}: training checkpoint has no EMA weights (was it written by `hint train vae`?)",
+            opts.out.join(TRAIN_FILE).display()
+        )
+    })?;
     let width = opts.config.feature_dim;
     let bar = progress_bar(opts, state.step);
     let mut log = std::fs::OpenOptions::new()
