@@ -18,15 +18,10 @@ use hint::tensor::{SeededRng, Tensor};
 use std::sync::Arc;
 use std::time::Instant;
 
+mod common;
+
 fn main() {
-    let threads: usize = std::env::var("HINT_THREADS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(2);
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(threads)
-        .build()
-        .expect("thread pool");
+    let (threads, pool) = common::pool("HINT_THREADS");
     pool.install(|| {
         println!("generation, 16-frame window, 10 steps, CFG w=5, {threads} threads; median / min");
         let mut rng = SeededRng::new(1);
@@ -48,19 +43,18 @@ fn main() {
                 let mut g = Generator::new(&den, &vae, &hist, text.clone(), 300, SampleOptions::default(), 3)
                     .expect("generator");
                 g.next_window();
-                let mut v: Vec<f64> = (0..reps)
+                let v: Vec<f64> = (0..reps)
                     .map(|_| {
                         let t0 = Instant::now();
                         g.next_window();
                         t0.elapsed().as_secs_f64()
                     })
                     .collect();
-                v.sort_by(|a, b| a.total_cmp(b));
                 println!(
                     "{preset:>5} ({:.1} M denoiser params) {n} persons: {:.3} s / {:.3} s per window",
                     den.num_params() as f64 / 1e6,
-                    v[v.len() / 2],
-                    v[0]
+                    common::median(v.clone()),
+                    common::min(&v),
                 );
             }
         }

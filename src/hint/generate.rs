@@ -66,6 +66,22 @@ pub fn denormalize(codec: &dyn MotionCodec, x: &mut [f32]) {
     }
 }
 
+/// One partner row of the interaction condition (Eq. 4 and Eq. 6): partner j's
+/// de-normalised history `[H, D]` moved into person i's canonical frame, normalised,
+/// with the relative transform `R^{i←j}, T^{i←j}` as its 9-number condition.
+pub fn partner_condition(
+    codec: &dyn MotionCodec,
+    me: &Rigid,
+    partner: &Rigid,
+    partner_history_denorm: &[f32],
+) -> (Vec<f32>, [f32; 9]) {
+    let rel = Rigid::relative(me, partner);
+    let mut h = partner_history_denorm.to_vec();
+    rel.apply_features(&mut h);
+    normalize(codec, &mut h);
+    (h, rel.to_condition())
+}
+
 /// Sampling settings.
 #[derive(Clone, Copy, Debug)]
 pub struct SampleOptions {
@@ -253,12 +269,12 @@ impl<'a> Generator<'a> {
                 let partners = (0..n)
                     .filter(|&j| j != i)
                     .map(|j| {
-                        let rel =
-                            Rigid::relative(&self.persons[i].transform, &self.persons[j].transform);
-                        let mut h = denorm[j].clone();
-                        rel.apply_features(&mut h);
-                        normalize(self.codec, &mut h);
-                        (h, rel.to_condition())
+                        partner_condition(
+                            self.codec,
+                            &self.persons[i].transform,
+                            &self.persons[j].transform,
+                            &denorm[j],
+                        )
                     })
                     .collect();
                 PersonConditions {

@@ -26,7 +26,9 @@ use crate::hint::conditions::{PersonConditions, TextCondition, WindowConditions}
 use crate::hint::denoiser::Denoiser;
 use crate::hint::diffusion::{Diffusion, Sampler, TEXT_DROP};
 use crate::hint::features::D;
-use crate::hint::generate::{denormalize, normalize, sample_latents, MotionCodec, SampleOptions};
+use crate::hint::generate::{
+    denormalize, normalize, partner_condition, sample_latents, MotionCodec, SampleOptions,
+};
 use crate::hint::history_schedule::{next_history, HistorySchedule};
 use crate::hint::interaction_losses::{
     interaction_loss, joint_positions, transform_joints, InteractionWeights,
@@ -108,11 +110,8 @@ impl SceneRows {
                 let partners = (0..n)
                     .filter(|&j| j != i)
                     .map(|j| {
-                        let rel = Rigid::relative(&me.transform, &self.persons[j].transform);
-                        let mut h = self.persons[j].history.clone();
-                        rel.apply_features(&mut h);
-                        normalize(codec, &mut h);
-                        (h, rel.to_condition())
+                        let other = &self.persons[j];
+                        partner_condition(codec, &me.transform, &other.transform, &other.history)
                     })
                     .collect();
                 PersonConditions {
