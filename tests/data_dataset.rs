@@ -156,3 +156,65 @@ fn trial_split_is_deterministic_disjoint_and_complete() {
     all_sorted.sort();
     assert_eq!(seen, all_sorted);
 }
+
+#[test]
+fn tiny_stds_are_floored_at_a_quarter_of_their_block_median() {
+    use hint::hint::dataset::{floor_stds, STD_FLOOR_FRACTION};
+    use hint::hint::features::{ROT, VEL};
+    // Two persons' widths: blocks are floored per person.
+    let mut std: Vec<f32> = (0..2 * D).map(|k| 0.1 + 0.001 * (k % D) as f32).collect();
+    std[ROT + 12] = 0.008;
+    std[D + VEL + 1] = 1e-3;
+    let before = std.clone();
+    floor_stds(&mut std);
+    let median = |a: usize, b: usize, s: &[f32]| {
+        let mut v = s[a..b].to_vec();
+        v.sort_by(f32::total_cmp);
+        v[v.len() / 2]
+    };
+    let rot_floor = STD_FLOOR_FRACTION * median(ROT, ROT + 126, &before);
+    assert!((std[ROT + 12] - rot_floor).abs() < 1e-7, "{}", std[ROT + 12]);
+    let vel_floor = STD_FLOOR_FRACTION * median(D + VEL, D + ROT, &before);
+    assert!((std[D + VEL + 1] - vel_floor).abs() < 1e-7);
+    let changed = std.iter().zip(&before).filter(|(a, b)| a != b).count();
+    assert_eq!(changed, 2, "ordinary channels are untouched");
+}
+
+#[test]
+fn median_bone_lengths_recover_the_body_of_the_data() {
+    use hint::hint::dataset::median_bone_lengths;
+    use hint::hint::skeleton::{bone_lengths, PARENTS};
+    let rest = hint::hint::generate::rest_pose();
+    // 40 frames of the rest pose walking forward, with every fifth frame's left
+    // forearm stretched by 5 cm: the median ignores the outliers.
+    let poses: Vec<_> = (0..40)
+        .map(|t| {
+            let mut p = rest.map(|v| v + glam::Vec3::new(0.0, 0.0, 0.03 * t as f32));
+            if t % 5 == 0 {
+                let (elbow, wrist) = (18, 20);
+                let d = (p[wrist] - p[elbow]).normalize();
+                p[wrist] += 0.05 * d;
+            }
+            p
+        })
+        .collect();
+    let m = PersonMotion::from_positions(poses);
+    let c = Clip::new(Scene {
+        id: "rest".into(),
+        persons: vec![m.clone(), m],
+        fps: 30.0,
+        captions: vec![],
+    });
+    let got = median_bone_lengths(&[c]);
+    let want = bone_lengths(&rest);
+    assert_eq!(got[0], 0.0);
+    for j in 1..22 {
+        assert!(
+            (got[j] - want[j - 1]).abs() < 1e-5,
+            "joint {j} (parent {}): {} vs {}",
+            PARENTS[j],
+            got[j],
+            want[j - 1]
+        );
+    }
+}

@@ -75,6 +75,12 @@ fn tiny_vae_reconstruction_loss_falls_five_fold() {
     // The saved model loads and reports what was trained.
     let m = MotionVae::load(&out.join("model")).unwrap();
     assert_eq!(m.latent_std(), r.latent_std);
+    // It carries the training data's bones (the synthetic body's thigh, say).
+    let bones = m.bone_lengths().expect("a trained VAE records bone lengths");
+    let clip = &data()[0].train[0];
+    let thigh = (clip.scene.persons[0].positions[0][4] - clip.scene.persons[0].positions[0][1])
+        .length();
+    assert!((bones[4] - thigh).abs() < 0.01 * thigh, "{} vs {thigh}", bones[4]);
 }
 
 fn encodings(m: &MotionVae, clip: &Clip) -> Vec<f32> {
@@ -135,11 +141,15 @@ fn save_load_round_trip_decodes_identically() {
     let cfg = VaeConfig::preset("tiny", LatentSpace::Canonical).unwrap();
     let mut m = MotionVae::new(cfg, "tiny", stats, 11);
     m.set_latent_std(0.73);
+    let mut lengths = [0.0; 22];
+    lengths[5] = 0.41;
+    m.set_bone_lengths(lengths);
     let dir = temp_dir("vae-save");
     m.save(&dir).unwrap();
     let l = MotionVae::load(&dir).unwrap();
     assert_eq!(l.config, m.config);
     assert_eq!(l.latent_std(), 0.73);
+    assert_eq!(l.bone_lengths(), Some(lengths));
     assert_eq!(l.stats, m.stats);
     let z = Var::constant(Tensor::randn(&[2, cfg.latent_dim], 1));
     let h = Var::constant(Tensor::randn(&[2, 4, 262], 2));

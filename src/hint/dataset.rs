@@ -221,7 +221,8 @@ pub fn mirror_rotation_blocks(blocks: &[[f32; 126]]) -> Vec<[f32; 126]> {
 pub struct NormStats {
     /// `[262]` means.
     pub mean: Vec<f32>,
-    /// `[262]` standard deviations; dimensions that never vary (std < 1e-4) get 1.
+    /// `[262]` standard deviations; dimensions that never vary (std < 1e-4) get 1, and
+    /// none is below a quarter of its feature block's median ([`floor_stds`]).
     pub std: Vec<f32>,
 }
 
@@ -342,13 +343,47 @@ pub fn batch(windows: &[(SceneWindow, String)], stats: &NormStats) -> WindowBatc
     }
 }
 
+/// The median length (metres) of each joint's bone from its parent over every frame of
+/// every person of `clips`, indexed by the child joint (index 0, the pelvis, is 0): the
+/// data's typical body, which generation uses for its standing rest pose. A mirrored
+/// copy has the same lengths with left and right swapped, so the result is symmetrised
+/// by averaging each bone with its mirror.
+pub fn median_bone_lengths(clips: &[Clip]) -> [f32; crate::hint::skeleton::J] {
+    use crate::hint::skeleton::{bone_lengths, mirror_joint, J};
+    let mut per_bone: Vec<Vec<f32>> = vec![Vec::new(); J - 1];
+    for c in clips {
+        for p in &c.scene.persons {
+            for pose in &p.positions {
+                for (k, l) in bone_lengths(pose).iter().enumerate() {
+                    per_bone[k].push(*l);
+                }
+            }
+        }
+    }
+    let mut out = [0.0f32; J];
+    for (k, v) in per_bone.iter_mut().enumerate() {
+        if v.is_empty() {
+            continue;
+        }
+        v.sort_by(f32::total_cmp);
+        out[k + 1] = v[v.len() / 2];
+    }
+    let raw = out;
+    for j in 1..J {
+        out[j] = 0.5 * (raw[j] + raw[mirror_joint(j)]);
+    }
+    out
+}
+
 /// Per-channel mean and std from f64 sums and sums of squares over `n` rows; a
-/// constant channel (std < 1e-4) gets std 1 so that normalising it cannot blow up.
-/// Shared by [`NormStats::compute`] and the VAE's window statistics.
+/// constant channel (std < 1e-4) gets std 1 so that normalising it cannot blow up, and
+/// every other channel's std is raised to at least [`STD_FLOOR_FRACTION`] of the median
+/// std of its feature block ([`floor_stds`]). Shared by [`NormStats::compute`] and the
+/// VAE's window statistics; `sum.len()` is a multiple of 262 (one block set per person).
 pub(crate) fn mean_std(sum: &[f64], sq: &[f64], n: usize) -> (Vec<f32>, Vec<f32>) {
     let n = n.max(1) as f64;
     let mean = sum.iter().map(|s| (s / n) as f32).collect();
-    let std = sum
+    let mut std: Vec<f32> = sum
         .iter()
         .zip(sq)
         .map(|(s, q)| {
@@ -361,7 +396,44 @@ pub(crate) fn mean_std(sum: &[f64], sq: &[f64], n: usize) -> (Vec<f32>, Vec<f32>
             }
         })
         .collect();
+    floor_stds(&mut std);
     (mean, std)
+}
+
+/// The floor under a channel's std, as a fraction of its block's median std.
+pub const STD_FLOOR_FRACTION: f32 = 0.25;
+
+/// Raises every std to at least [`STD_FLOOR_FRACTION`] × the median std of its block
+/// (positions, velocities, rotations, contacts: the layout of
+/// [`crate::hint::features`]), person by person for multi-person widths.
+///
+/// Why: a few 6D rotation channels barely move in the CMU training data (the spine
+/// joints the retargeting keeps nearly rigid, std 0.008–0.03 against a block median of
+/// 0.21). Divided by such a std, a small absolute difference on a held-out clip turns
+/// into tens of standard deviations, and those three or four channels then dominate
+/// every normalised loss and metric (measured: about a third of the VAE's validation
+/// error came from three of them). With the floor those channels weigh like an ordinary
+/// rotation channel; no channel that varies normally is touched (the velocity block's
+/// smallest std is a third of its median, the position block's a quarter).
+/// Constant channels (std exactly 1 from [`mean_std`]) are left alone.
+pub fn floor_stds(std: &mut [f32]) {
+    use crate::hint::features::{CONTACT, ROT, VEL};
+    assert!(
+        std.len().is_multiple_of(D),
+        "floor_stds: width {} is not a multiple of {D}",
+        std.len()
+    );
+    for person in std.chunks_exact_mut(D) {
+        for (a, b) in [(0, VEL), (VEL, ROT), (ROT, CONTACT), (CONTACT, D)] {
+            let block = &mut person[a..b];
+            let mut sorted = block.to_vec();
+            sorted.sort_by(f32::total_cmp);
+            let floor = STD_FLOOR_FRACTION * sorted[sorted.len() / 2];
+            for v in block.iter_mut() {
+                *v = v.max(floor);
+            }
+        }
+    }
 }
 
 /// `(clip, first window index)` of every run of `run_len` consecutive windows that fits

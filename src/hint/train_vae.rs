@@ -257,7 +257,8 @@ pub fn train(opts: &TrainOptions, datasets: &[DataSplits]) -> Result<TrainReport
         (m, tr, extra.rec_history)
     } else {
         let stats = window_stats(&train_clips, latent);
-        let m = MotionVae::new(opts.config, &opts.preset, stats, opts.seed);
+        let mut m = MotionVae::new(opts.config, &opts.preset, stats, opts.seed);
+        m.set_bone_lengths(crate::hint::dataset::median_bone_lengths(&train_clips));
         let params = named_params(&m, "");
         let tr = TrainingState {
             step: 0,
@@ -341,10 +342,11 @@ pub fn train(opts: &TrainOptions, datasets: &[DataSplits]) -> Result<TrainReport
                     .collect(),
             );
             bar.set_message(format!(
-                "rec {:.4} kl {:.2} cons {:.2e} |g| {:.2} p_pred {:.2} val {:.4}/{:.3}m",
+                "rec {:.4} kl {:.2} cons {:.2e} bone {:.1e} |g| {:.2} p_pred {:.2} val {:.4}/{:.3}m",
                 loss.rec,
                 loss.kl,
                 loss.consistency,
+                loss.bone,
                 gnorm,
                 sched.predicted_probability(step - 1),
                 val_rec,
@@ -355,7 +357,7 @@ pub fn train(opts: &TrainOptions, datasets: &[DataSplits]) -> Result<TrainReport
                 (val_rec, val_mpjpe) = validate(&model, &params, &ema, &val);
                 let line = serde_json::json!({
                     "step": step, "rec": loss.rec, "kl": loss.kl, "consistency": loss.consistency,
-                    "val_rec": val_rec, "val_mpjpe_m": val_mpjpe, "lr": lr.lr(step - 1),
+                    "bone": loss.bone, "val_rec": val_rec, "val_mpjpe_m": val_mpjpe, "lr": lr.lr(step - 1),
                 });
                 writeln!(log, "{line}").map_err(|e| format!("log.jsonl: {e}"))?;
             }

@@ -168,6 +168,9 @@ impl VaeConfig {
 struct VaeMeta {
     config: VaeConfig,
     latent_std: f32,
+    /// Absent in models saved before the field existed.
+    #[serde(default)]
+    bone_lengths: Option<Vec<f32>>,
 }
 
 /// The motion VAE (module docs). Parameter names follow DART's `AutoMldVae`.
@@ -179,6 +182,7 @@ pub struct MotionVae {
     /// Per-channel normalisation of the W-wide frames.
     pub stats: NormStats,
     latent_std: f32,
+    bone_lengths: Option<[f32; J]>,
     skel_embedding: Linear,
     global_motion_token: Var,
     encoder_pe: LearnedPositionalEncoding,
@@ -222,6 +226,7 @@ impl MotionVae {
             preset: preset.to_string(),
             stats,
             latent_std: 1.0,
+            bone_lengths: None,
             skel_embedding: Linear::new(config.feature_dim, c, true, &mut rng),
             global_motion_token: Var::param(tokens),
             encoder_pe: LearnedPositionalEncoding::new(2 + H + K, c, &mut rng),
@@ -247,6 +252,18 @@ impl MotionVae {
     /// Sets the latent scale (the trainer measures it before saving).
     pub fn set_latent_std(&mut self, s: f32) {
         self.latent_std = s;
+    }
+
+    /// The median length (metres) of each joint's bone from its parent over the training
+    /// data (index 0, the pelvis, is 0), recorded by `hint train vae`; `None` for models
+    /// saved before it was. Generation builds its standing rest pose from it.
+    pub fn bone_lengths(&self) -> Option<[f32; J]> {
+        self.bone_lengths
+    }
+
+    /// Records the training data's bone lengths ([`MotionVae::bone_lengths`]).
+    pub fn set_bone_lengths(&mut self, lengths: [f32; J]) {
+        self.bone_lengths = Some(lengths);
     }
 
     fn check(&self, what: &str, x: &Var, t: usize) {
@@ -372,6 +389,7 @@ impl MotionVae {
         let meta = VaeMeta {
             config: self.config,
             latent_std: self.latent_std,
+            bone_lengths: self.bone_lengths.map(|b| b.to_vec()),
         };
         let mut normalisation = BTreeMap::new();
         normalisation.insert("motion".to_string(), self.stats.clone());
@@ -418,6 +436,22 @@ impl MotionVae {
         }
         let mut m = MotionVae::new(c, &config.preset, stats, 0);
         m.latent_std = meta.latent_std;
+        if let Some(b) = meta.bone_lengths {
+            let lengths: [f32; J] = b.as_slice().try_into().map_err(|_| {
+                format!(
+                    "{}: bone_lengths holds {} numbers, expected {J}",
+                    what.display(),
+                    b.len()
+                )
+            })?;
+            if lengths.iter().any(|l| !(l.is_finite() && *l >= 0.0)) {
+                return Err(format!(
+                    "{}: bone_lengths must be finite and non-negative",
+                    what.display()
+                ));
+            }
+            m.bone_lengths = Some(lengths);
+        }
         Ok(m)
     }
 
