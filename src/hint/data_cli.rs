@@ -336,13 +336,7 @@ fn convert(
         MotionSource::BvhPairs(..) => "interhuman",
     });
     let ids = source.all_ids()?;
-    let bar = indicatif::ProgressBar::new(ids.len() as u64);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{bar:30} {pos}/{len} clips {per_sec} eta {eta} {msg}",
-        )
-        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-    );
+    let bar = crate::hint::progress::bar(ids.len() as u64, 0, "clips");
     for id in &ids {
         bar.set_message(id.clone());
         // Resume: a clip whose outputs exist already is skipped.

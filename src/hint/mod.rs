@@ -14,6 +14,7 @@ pub mod generate_cli;
 pub mod history_schedule;
 pub mod interaction_losses;
 pub mod io;
+pub mod progress;
 pub mod retarget;
 pub mod rotations;
 pub mod skeleton;

@@ -408,16 +408,7 @@ fn progress_bar(opts: &TrainOptions, start: u64) -> indicatif::ProgressBar {
     if !opts.progress {
         return indicatif::ProgressBar::hidden();
     }
-    let bar = indicatif::ProgressBar::new(opts.steps);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{elapsed_precise} [{bar:30}] {pos}/{len} {per_sec} ETA {eta} {msg}",
-        )
-        .expect("static template")
-        .progress_chars("=> "),
-    );
-    bar.set_position(start);
-    bar
+    crate::hint::progress::bar(opts.steps, start, "steps")
 }
 
 #[allow(clippy::too_many_arguments)]
