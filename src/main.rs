@@ -33,6 +33,9 @@ enum Command {
     Eval(hint::hint::eval_vae::EvalCommand),
     /// Generate N-person motion from text with a trained denoiser and VAE.
     Generate(hint::hint::generate_cli::GenerateArgs),
+    /// Motion statistics of generated scenes and datasets: root height, bone drift,
+    /// foot sliding, inter-person penetration.
+    Stats(hint::hint::motion_stats_cli::StatsArgs),
 }
 
 fn simd_level() -> &'static str {
@@ -81,6 +84,7 @@ fn run(cli: Cli) -> Result<(), String> {
         Command::Train(cmd) => hint::hint::train_vae::run(cmd),
         Command::Eval(cmd) => hint::hint::eval_vae::run(cmd),
         Command::Generate(args) => hint::hint::generate_cli::run(args),
+        Command::Stats(args) => hint::hint::motion_stats_cli::run(args),
     }
 }
 

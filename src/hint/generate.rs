@@ -15,8 +15,24 @@
 //!
 //! A new text can be set at any window boundary ([`Generator::set_text`]): its window
 //! index restarts at 0 with its own T_N (the paper's continuously updated guidance).
+//!
+//! **Bone-length projection** (a post-process beside the paper, on by default,
+//! [`Generator::set_bone_projection`]): the 262-d features hold free joint positions, so
+//! nothing in the paper's representation or losses ties a decoded window to one skeleton,
+//! and because each window's history is the previous window's output the length errors
+//! compound window over window (per-bone length std up to 20–48 % of the bone's median over
+//! a 300-frame rollout of an early model, as `hint stats` measures it). After step 2, each
+//! person's K decoded frames are rebuilt in kinematic order (parents before children,
+//! [`PARENTS`]): every bone keeps its decoded direction and gets that person's length
+//! measured on its first history frame ([`crate::hint::bone_projection`]). The velocity
+//! channels are then recomputed from the corrected positions, so the next history (step 4)
+//! is self-consistent; rotations (6D) and contacts stay as decoded. The world output is the
+//! corrected motion. The pelvis is the anchor: where the decoder's bones are systematically
+//! shorter than the start pose's, the corrected feet end up lower (or, with longer decoded
+//! bones, higher) than decoded, which `hint stats`' floor rows show.
 
 use crate::autograd::{no_grad, Var};
+use crate::hint::bone_projection::{parent_bone_lengths, project_bone_lengths};
 use crate::hint::canonical::{Rigid, H, K};
 use crate::hint::conditions::{PersonConditions, TextCondition, WindowConditions};
 use crate::hint::denoiser::Denoiser;
@@ -44,6 +60,12 @@ pub trait MotionCodec {
     fn decode(&self, ctx: &Ctx, z: &Var, history: &Var) -> Var;
     /// Per-channel `(mean, std)` of the D-wide frames.
     fn stats(&self) -> (&[f32], &[f32]);
+    /// Rest bone lengths of the model's training data: per joint, the length (metres) of
+    /// the bone from its parent, index 0 = 0; `None` when the model does not know them
+    /// ([`rest_histories_for`] then uses [`REST_BONES`]).
+    fn rest_bones(&self) -> Option<[f32; J]> {
+        None
+    }
 }
 
 /// Normalises `[T, D]` rows in place.
@@ -146,6 +168,8 @@ struct PersonState {
     history: Vec<f32>,
     /// World → the current canonical frame.
     transform: Rigid,
+    /// Per joint, the bone length from its parent on the first history frame (index 0 = 0).
+    bones: [f32; J],
 }
 
 /// One generated window: K world-space frames per person.
@@ -172,6 +196,7 @@ pub struct Generator<'a> {
     seq_index: usize,
     segment: usize,
     rng: SeededRng,
+    project_bones: bool,
 }
 
 impl<'a> Generator<'a> {
@@ -213,6 +238,7 @@ impl<'a> Generator<'a> {
                 Ok(PersonState {
                     history: f,
                     transform,
+                    bones: parent_bone_lengths(&poses[0]),
                 })
             })
             .collect::<Result<Vec<_>, String>>()?;
@@ -231,7 +257,13 @@ impl<'a> Generator<'a> {
             seq_index: 0,
             segment: 0,
             rng: SeededRng::new(seed),
+            project_bones: true,
         })
+    }
+
+    /// Turns the bone-length projection (module docs) on (the default) or off.
+    pub fn set_bone_projection(&mut self, on: bool) {
+        self.project_bones = on;
     }
 
     /// The H history frames each person starts from (world space), for output.
@@ -319,6 +351,9 @@ impl<'a> Generator<'a> {
             denormalize(self.codec, &mut hist);
             let mut fut = future[i * K * D..(i + 1) * K * D].to_vec();
             denormalize(self.codec, &mut fut);
+            if self.project_bones {
+                project_bone_lengths(&mut fut, &p.bones);
+            }
             let back = p.transform.inverse();
             poses.push(
                 fut.chunks_exact(D)
@@ -346,27 +381,63 @@ impl<'a> Generator<'a> {
     }
 }
 
-/// Bone lengths (metres) from each joint's parent for the standing rest pose.
-const REST_BONES: [f32; J] = [
+/// Bone lengths (metres) from each joint's parent for the built-in standing rest pose
+/// (index 0 = 0), used when the codec has no [`MotionCodec::rest_bones`].
+pub const REST_BONES: [f32; J] = [
     0.0, 0.1, 0.1, 0.12, 0.38, 0.38, 0.14, 0.4, 0.4, 0.06, 0.12, 0.12, 0.2, 0.1, 0.1, 0.1, 0.13,
     0.13, 0.26, 0.26, 0.25, 0.25,
 ];
 
-/// A standing rest pose facing +Z, feet on the floor.
+/// A standing rest pose facing +Z, feet on the floor, with the built-in [`REST_BONES`].
 pub fn rest_pose() -> Pose {
+    rest_pose_with_bones(&REST_BONES)
+}
+
+/// A standing rest pose facing +Z, feet on the floor, with the given bone lengths (per
+/// joint, from its parent, metres; index 0 is ignored) along [`REST_DIRECTIONS`].
+pub fn rest_pose_with_bones(bones: &[f32; J]) -> Pose {
     let mut p = [Vec3::ZERO; J];
     for j in 1..J {
         let d = Vec3::from_array(REST_DIRECTIONS[j]);
-        p[j] = p[PARENTS[j] as usize] + d * REST_BONES[j];
+        p[j] = p[PARENTS[j] as usize] + d * bones[j];
     }
     let floor = p.iter().map(|v| v.y).fold(f32::INFINITY, f32::min);
     p.map(|v| v - Vec3::Y * floor)
 }
 
 /// `n` persons standing still for `H + 1` frames on a circle of radius `radius`, each
-/// facing the centre (two persons face each other `2·radius` apart).
+/// facing the centre (two persons face each other `2·radius` apart), with the built-in
+/// [`REST_BONES`].
 pub fn rest_histories(n: usize, radius: f32) -> Vec<Vec<Pose>> {
-    let base = rest_pose();
+    rest_histories_with_bones(n, radius, &REST_BONES)
+}
+
+/// [`rest_histories`] for the codec's data: its [`MotionCodec::rest_bones`] when it has
+/// them, else [`REST_BONES`]. Bone lengths that are not finite and non-negative are an
+/// error (they come from a model file).
+pub fn rest_histories_for(
+    codec: &dyn MotionCodec,
+    n: usize,
+    radius: f32,
+) -> Result<Vec<Vec<Pose>>, String> {
+    let bones = match codec.rest_bones() {
+        Some(b) => {
+            if let Some(j) = (1..J).find(|&j| !(b[j].is_finite() && b[j] >= 0.0)) {
+                return Err(format!(
+                    "the model's rest bone length of joint {j} is {} (expected a finite length >= 0)",
+                    b[j]
+                ));
+            }
+            b
+        }
+        None => REST_BONES,
+    };
+    Ok(rest_histories_with_bones(n, radius, &bones))
+}
+
+/// [`rest_histories`] with the given bone lengths (per joint, from its parent, metres).
+pub fn rest_histories_with_bones(n: usize, radius: f32, bones: &[f32; J]) -> Vec<Vec<Pose>> {
+    let base = rest_pose_with_bones(bones);
     (0..n)
         .map(|i| {
             let a = std::f32::consts::TAU * i as f32 / n as f32;
@@ -399,5 +470,17 @@ mod tests {
                 assert!(low.abs() < 1e-6);
             }
         }
+    }
+
+    #[test]
+    fn rest_pose_takes_the_given_bone_lengths() {
+        let mut bones = REST_BONES;
+        bones[4] = 0.45;
+        bones[18] = 0.3;
+        let got = parent_bone_lengths(&rest_pose_with_bones(&bones));
+        for j in 1..J {
+            assert!((got[j] - bones[j]).abs() < 1e-6, "joint {j}");
+        }
+        assert_eq!(rest_pose(), rest_pose_with_bones(&REST_BONES));
     }
 }

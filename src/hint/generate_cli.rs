@@ -5,11 +5,17 @@
 //! given value) is its T_N and sets how many K-frame windows it drives (⌈T_N / K⌉). The
 //! output holds the H start frames and then every generated window, so a segment list of
 //! total F frames gives H + K·Σ⌈T_N/K⌉ frames.
+//!
+//! Each window's joints are projected onto the start pose's bone lengths
+//! ([`crate::hint::bone_projection`]) unless `--free-bones` is given; `--history rest`
+//! stands on the model's own rest bone lengths when it has them
+//! ([`crate::hint::generate::MotionCodec::rest_bones`]). At the end the
+//! [`crate::hint::motion_stats`] summary of the written scene is printed.
 
 use crate::hint::canonical::{H, K};
 use crate::hint::diffusion::{Sampler, DEFAULT_GUIDANCE};
 use crate::hint::export::{write_scene, GeneratedScene, Segment};
-use crate::hint::generate::{rest_histories, Generator, SampleOptions};
+use crate::hint::generate::{rest_histories_for, Generator, SampleOptions};
 use crate::hint::io::bvh::Bvh;
 use crate::hint::io::interhuman::read_person;
 use crate::hint::retarget::{convert_bvh, BvhConversion, JointMapping};
@@ -55,6 +61,9 @@ pub struct GenerateArgs {
     /// Text-encoder folder (default: HINT_TEXT_ENCODER or the cache).
     #[arg(long)]
     pub text_encoder: Option<PathBuf>,
+    /// Keep the decoded bone lengths (no projection onto the start pose's skeleton).
+    #[arg(long)]
+    pub free_bones: bool,
 }
 
 /// The last H + 1 frames of one person from a BVH or InterHuman npy file.
@@ -106,7 +115,8 @@ pub fn run(a: GenerateArgs) -> Result<(), String> {
     let vae_dir = a.vae.clone().unwrap_or_else(|| PathBuf::from(&meta.vae));
     let vae = load_vae(&vae_dir).map_err(|e| format!("{e} (pass --vae)"))?;
     let history: Vec<Vec<Pose>> = if a.history.len() == 1 && a.history[0] == "rest" {
-        rest_histories(a.persons, 0.6)
+        rest_histories_for(&vae, a.persons, 0.6)
+            .map_err(|e| format!("{}: {e}", vae_dir.display()))?
     } else if a.history.len() == a.persons {
         a.history
             .iter()
@@ -134,6 +144,7 @@ pub fn run(a: GenerateArgs) -> Result<(), String> {
         opts,
         a.seed,
     )?;
+    gen.set_bone_projection(!a.free_bones);
     let mut persons: Vec<Vec<Pose>> = gen.initial_frames().to_vec();
     let mut segments = Vec::new();
     let total: usize = (0..a.text.len()).map(|i| frames_of(i).div_ceil(K)).sum();
@@ -175,6 +186,12 @@ pub fn run(a: GenerateArgs) -> Result<(), String> {
         scene.persons[0].len(),
         files.len(),
         a.out.display()
+    );
+    let stats = crate::hint::motion_stats::scene_stats(&scene.persons, scene.fps);
+    println!(
+        "stats (hint stats {} for the table):\n{}",
+        a.out.display(),
+        crate::hint::motion_stats::summary(&stats)
     );
     Ok(())
 }

@@ -1,5 +1,6 @@
 //! The HINT method: motion data, canonical space, text, VAE, denoiser, training, generation.
 
+pub mod bone_projection;
 pub mod canonical;
 pub mod conditions;
 pub mod data_cli;
@@ -14,6 +15,8 @@ pub mod generate_cli;
 pub mod history_schedule;
 pub mod interaction_losses;
 pub mod io;
+pub mod motion_stats;
+pub mod motion_stats_cli;
 pub mod retarget;
 pub mod rotations;
 pub mod skeleton;
