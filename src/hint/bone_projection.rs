@@ -1,7 +1,18 @@
 //! The bone-length projection of generated windows (a post-process beside the paper;
 //! [`crate::hint::generate`]'s module docs say why): each decoded frame is rebuilt in
 //! kinematic order with the person's own bone lengths and the decoded bone directions,
-//! and the velocity channels are recomputed from the corrected positions.
+//! then lifted or lowered so that its lowest joint keeps its decoded height, and the
+//! velocity channels are recomputed from the corrected positions.
+//!
+//! Why the vertical shift: rebuilding from the pelvis alone moves every error of the
+//! decoded leg lengths into the feet. A decoder whose legs come out shorter than the
+//! start pose's then pushes the corrected feet through the floor: on an early model
+//! started from a ground-truth history (`hint stats`, 300 frames), the pelvis-anchored
+//! rebuild sank the lowest joint 8.5 cm below the floor on average (0.01 cm decoded),
+//! the floor-anchored one 0.01 cm, with the pelvis height back at the data's (0.91 m).
+//! Ground contact is what the data pin down best (the features' contact labels and
+//! the floor at `y = 0`), so the rebuild keeps it and lets the pelvis height follow
+//! the skeleton; the horizontal placement still hangs from the decoded pelvis.
 
 // Joint indices are the natural loop variables here.
 #![allow(clippy::needless_range_loop)]
@@ -22,8 +33,9 @@ pub fn parent_bone_lengths(pose: &Pose) -> [f32; J] {
 /// The bone-length projection of one person's `[T, D]` de-normalised frames, in place
 /// (module docs): joints are rebuilt parents first, each bone with its decoded
 /// direction (the rest direction [`REST_DIRECTIONS`] where the decoded bone has no
-/// length) and the length `bones[j]` (per joint, from its parent); the pelvis stays.
-/// Velocities are recomputed as `p(t+1) − p(t)` from the corrected positions; the last
+/// length) and the length `bones[j]` (per joint, from its parent) from the decoded
+/// pelvis; then the frame moves vertically so that its lowest joint is as high as the
+/// decoded frame's lowest joint (module docs). Velocities are recomputed as `p(t+1) − p(t)` from the corrected positions; the last
 /// frame's successor is its decoded position plus its decoded velocity, projected the
 /// same way. Rotations and contacts are left alone.
 pub fn project_bone_lengths(frames: &mut [f32], bones: &[f32; J]) {
@@ -43,6 +55,11 @@ pub fn project_bone_lengths(frames: &mut [f32], bones: &[f32; J]) {
                 Vec3::from_array(REST_DIRECTIONS[j])
             };
             out[j] = out[parent] + dir * bones[j];
+        }
+        let lowest = |p: &Pose| p.iter().map(|v| v.y).fold(f32::INFINITY, f32::min);
+        let lift = lowest(raw) - lowest(&out);
+        for v in out.iter_mut() {
+            v.y += lift;
         }
         out
     };
@@ -82,7 +99,8 @@ mod tests {
     use crate::tensor::SeededRng;
 
     /// Stretched, noisy frames come back with the target lengths, the decoded bone
-    /// directions, the pelvis unchanged, and velocities that difference the positions.
+    /// directions, the pelvis's horizontal place and the lowest joint's height unchanged,
+    /// and velocities that difference the positions.
     #[test]
     fn projection_sets_lengths_keeps_directions_and_rebuilds_velocities() {
         let mut rng = SeededRng::new(4);
@@ -105,7 +123,10 @@ mod tests {
         let rows = frames.len() / D;
         assert_eq!(rows, 6);
         for t in 0..rows {
-            assert_eq!(pos(&frames, t, 0, 0), pos(&before, t, 0, 0));
+            let (new, old) = (pos(&frames, t, 0, 0), pos(&before, t, 0, 0));
+            assert_eq!((new.x, new.z), (old.x, old.z));
+            let lowest = |f: &[f32]| (0..J).map(|j| pos(f, t, j, 0).y).fold(f32::MAX, f32::min);
+            assert!((lowest(&frames) - lowest(&before)).abs() < 1e-6, "t {t}");
             for j in 1..J {
                 let p = PARENTS[j] as usize;
                 let new = pos(&frames, t, j, 0) - pos(&frames, t, p, 0);

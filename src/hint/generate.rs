@@ -27,9 +27,9 @@
 //! measured on its first history frame ([`crate::hint::bone_projection`]). The velocity
 //! channels are then recomputed from the corrected positions, so the next history (step 4)
 //! is self-consistent; rotations (6D) and contacts stay as decoded. The world output is the
-//! corrected motion. The pelvis is the anchor: where the decoder's bones are systematically
-//! shorter than the start pose's, the corrected feet end up lower (or, with longer decoded
-//! bones, higher) than decoded, which `hint stats`' floor rows show.
+//! corrected motion. Each rebuilt frame hangs from the decoded pelvis horizontally and
+//! keeps its decoded lowest-joint height (ground contact), so that systematically short or
+//! long decoded legs do not push the feet through the floor or lift them off it.
 
 use crate::autograd::{no_grad, Var};
 use crate::hint::bone_projection::{parent_bone_lengths, project_bone_lengths};
