@@ -150,6 +150,9 @@ impl MotionCodec for MotionVae {
     fn stats(&self) -> (&[f32], &[f32]) {
         (&self.stats.mean, &self.stats.std)
     }
+    fn rest_bones(&self) -> Option<[f32; crate::hint::skeleton::J]> {
+        self.bone_lengths()
+    }
 }
 
 /// Loads a CLS motion VAE (one person per window) for Stage II.
