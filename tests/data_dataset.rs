@@ -173,7 +173,11 @@ fn tiny_stds_are_floored_at_a_quarter_of_their_block_median() {
         v[v.len() / 2]
     };
     let rot_floor = STD_FLOOR_FRACTION * median(ROT, ROT + 126, &before);
-    assert!((std[ROT + 12] - rot_floor).abs() < 1e-7, "{}", std[ROT + 12]);
+    assert!(
+        (std[ROT + 12] - rot_floor).abs() < 1e-7,
+        "{}",
+        std[ROT + 12]
+    );
     let vel_floor = STD_FLOOR_FRACTION * median(D + VEL, D + ROT, &before);
     assert!((std[D + VEL + 1] - vel_floor).abs() < 1e-7);
     let changed = std.iter().zip(&before).filter(|(a, b)| a != b).count();

@@ -135,6 +135,7 @@ fn skeletons_side_by_side_overlap_by_the_known_depth() {
         assert!(close(r.overlap_mean.unwrap(), 0.38 - s, 1e-5));
         assert!(close(r.closest_min.unwrap(), s - 0.2, 1e-5));
         assert_eq!(r.overlap_deep_share, Some(deep));
+        assert!(close(r.pelvis_distance_mean.unwrap(), s, 1e-5));
     }
     // Far apart: no overlap; three persons make three pairs.
     let far = placed(0.0, Vec3::new(3.0, 0.0, 0.0));
@@ -430,4 +431,24 @@ fn rest_history_stands_on_the_codecs_bones() {
     let e = rest_histories_for(&StretchCodec::new(Some(bad)), 2, 0.7).unwrap_err();
     assert!(e.contains("joint 7"), "{e}");
     assert_eq!(PARENTS[7], 4);
+}
+
+#[test]
+fn a_steady_walk_gives_its_root_speed() {
+    // 1.5 m/s along a diagonal, with a vertical bob that must not count.
+    let dir = Vec3::new(0.6, 0.0, 0.8);
+    let walk: Vec<Pose> = (0..45)
+        .map(|t| {
+            let s = t as f32 / FPS;
+            placed(0.3, dir * (1.5 * s) + Vec3::Y * (0.02 * (9.0 * s).sin()))
+        })
+        .collect();
+    let r = person(&walk);
+    assert!(
+        close(r.root_speed_mean.unwrap(), 1.5, 1e-3),
+        "{:?}",
+        r.root_speed_mean
+    );
+    let still = person(&vec![placed(0.0, Vec3::ZERO); 10]);
+    assert_eq!(still.root_speed_mean, Some(0.0));
 }

@@ -76,11 +76,17 @@ fn tiny_vae_reconstruction_loss_falls_five_fold() {
     let m = MotionVae::load(&out.join("model")).unwrap();
     assert_eq!(m.latent_std(), r.latent_std);
     // It carries the training data's bones (the synthetic body's thigh, say).
-    let bones = m.bone_lengths().expect("a trained VAE records bone lengths");
+    let bones = m
+        .bone_lengths()
+        .expect("a trained VAE records bone lengths");
     let clip = &data()[0].train[0];
-    let thigh = (clip.scene.persons[0].positions[0][4] - clip.scene.persons[0].positions[0][1])
-        .length();
-    assert!((bones[4] - thigh).abs() < 0.01 * thigh, "{} vs {thigh}", bones[4]);
+    let thigh =
+        (clip.scene.persons[0].positions[0][4] - clip.scene.persons[0].positions[0][1]).length();
+    assert!(
+        (bones[4] - thigh).abs() < 0.01 * thigh,
+        "{} vs {thigh}",
+        bones[4]
+    );
 }
 
 fn encodings(m: &MotionVae, clip: &Clip) -> Vec<f32> {

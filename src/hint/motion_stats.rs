@@ -6,6 +6,8 @@
 //!
 //! Definitions (per person sequence, then pooled over sequences by [`StatsAccumulator`]):
 //! - **Root height**: the pelvis's height above the floor, per frame; mean, min, max.
+//! - **Root speed**: the pelvis's mean horizontal speed (m/s); with the pelvis distance
+//!   below it tells walking from dancing in place, which is how text steering is read.
 //! - **Bone-length drift**: for each of the 21 bones ([`crate::hint::skeleton::bones`]),
 //!   the standard deviation of its length over the frames and the largest
 //!   `|len(t) − len(0)|`, in metres and divided by the bone's median length over the
@@ -33,7 +35,8 @@
 //!   very convention the model learns, so its floor is `y = 0` too and its penetration
 //!   is 0 by construction: compare generated penetration to 0 and clearances to each other.
 //! - **Inter-person** (every pair of persons, every frame): the closest joint-to-joint
-//!   distance (min over 22 × 22 joint pairs), and the overlap depth of the skeletal
+//!   distance (min over 22 × 22 joint pairs), the mean horizontal pelvis-to-pelvis
+//!   distance, and the overlap depth of the skeletal
 //!   sphere proxy of App. G ([`SPHERE_RADII`]): `max over joint pairs of
 //!   max(0, r_a + r_b − ‖c_a − c_b‖)`. No joint pair is excluded, so bodies that touch on
 //!   purpose (a high five, holding hands, a hand on a shoulder) legitimately overlap:
@@ -147,6 +150,8 @@ pub struct StatsAccumulator {
     root_sum: f64,
     root_min: f32,
     root_max: f32,
+    root_speed_sum: f64,
+    root_speed_n: usize,
     // [std m, std rel, dev0 m, dev0 rel]: max, frame-weighted sum of per-sequence means,
     // and the weight.
     bone_max: [f32; 4],
@@ -162,6 +167,7 @@ pub struct StatsAccumulator {
     pair_frames: usize,
     closest_min: f32,
     closest_sum: f64,
+    pelvis_sum: f64,
     depth_sum: f64,
     depth_max: f32,
     deep_frames: usize,
@@ -175,6 +181,8 @@ impl Default for StatsAccumulator {
             root_sum: 0.0,
             root_min: f32::INFINITY,
             root_max: f32::NEG_INFINITY,
+            root_speed_sum: 0.0,
+            root_speed_n: 0,
             bone_max: [0.0; 4],
             bone_wsum: [0.0; 4],
             bone_w: 0.0,
@@ -188,6 +196,7 @@ impl Default for StatsAccumulator {
             pair_frames: 0,
             closest_min: f32::INFINITY,
             closest_sum: 0.0,
+            pelvis_sum: 0.0,
             depth_sum: 0.0,
             depth_max: 0.0,
             deep_frames: 0,
@@ -213,6 +222,11 @@ impl StatsAccumulator {
             self.pen_sum += pen as f64;
             self.pen_max = self.pen_max.max(pen);
             self.clear_sum += low.max(0.0) as f64;
+        }
+        for w in poses.windows(2) {
+            let d = w[1][0] - w[0][0];
+            self.root_speed_sum += (d.x.hypot(d.z) * fps) as f64;
+            self.root_speed_n += 1;
         }
         let drift = bone_drift(poses);
         let mut means = [0.0f64; 4];
@@ -251,6 +265,8 @@ impl StatsAccumulator {
             self.pair_frames += 1;
             self.closest_min = self.closest_min.min(closest);
             self.closest_sum += closest as f64;
+            let d = pa[0] - pb[0];
+            self.pelvis_sum += d.x.hypot(d.z) as f64;
             let depth = depth.max(0.0);
             self.depth_sum += depth as f64;
             self.depth_max = self.depth_max.max(depth);
@@ -290,6 +306,7 @@ impl StatsAccumulator {
             root_height_mean: div(self.root_sum, self.frames),
             root_height_min: fin(self.root_min),
             root_height_max: fin(self.root_max),
+            root_speed_mean: div(self.root_speed_sum, self.root_speed_n),
             bone_std_m: bone(0),
             bone_std_rel: bone(1),
             bone_dev0_m: bone(2),
@@ -304,6 +321,7 @@ impl StatsAccumulator {
             pair_frames: self.pair_frames,
             closest_min: fin(self.closest_min),
             closest_mean: div(self.closest_sum, self.pair_frames),
+            pelvis_distance_mean: div(self.pelvis_sum, self.pair_frames),
             overlap_mean: div(self.depth_sum, self.pair_frames),
             overlap_max: (self.pair_frames > 0).then_some(self.depth_max),
             overlap_deep_share: div(self.deep_frames as f64, self.pair_frames),
@@ -333,6 +351,8 @@ pub struct StatsReport {
     pub root_height_min: Option<f32>,
     /// Highest pelvis height.
     pub root_height_max: Option<f32>,
+    /// Mean horizontal pelvis speed (m/s).
+    pub root_speed_mean: Option<f32>,
     /// Per-bone length std over frames, metres.
     pub bone_std_m: BoneFigure,
     /// Per-bone length std relative to the bone's median length.
@@ -361,6 +381,8 @@ pub struct StatsReport {
     pub closest_min: Option<f32>,
     /// Mean per-frame closest distance.
     pub closest_mean: Option<f32>,
+    /// Mean horizontal pelvis-to-pelvis distance of a pair (m).
+    pub pelvis_distance_mean: Option<f32>,
     /// Mean per-frame sphere-proxy overlap depth.
     pub overlap_mean: Option<f32>,
     /// Max overlap depth.
@@ -395,6 +417,7 @@ pub fn table_rows(reports: &[&StatsReport]) -> Vec<(String, Vec<String>)> {
                 opt(r.root_height_max, 1.0, 3)
             )
         }),
+        ("root speed mean (m/s)", |r| opt(r.root_speed_mean, 1.0, 3)),
         ("bone std mean / max (cm)", |r| {
             format!(
                 "{:.2} / {:.2}",
@@ -449,6 +472,9 @@ pub fn table_rows(reports: &[&StatsReport]) -> Vec<(String, Vec<String>)> {
                 opt(r.closest_min, 1.0, 3),
                 opt(r.closest_mean, 1.0, 3)
             )
+        }),
+        ("pelvis distance mean (m)", |r| {
+            opt(r.pelvis_distance_mean, 1.0, 3)
         }),
         ("sphere overlap mean / max (cm)", |r| {
             format!(
