@@ -24,11 +24,29 @@ use crate::hint::train_diffusion_cli::{load_vae, TextTable};
 use clap::Args;
 use std::path::{Path, PathBuf};
 
+/// The shipped model: the `small` preset trained on the CMU pairs (both stages, about 30
+/// minutes each on 2 cores; `models/README.md` says how). Its config names its VAE as
+/// `../vae`, relative to the denoiser folder.
+pub const DEFAULT_MODEL: &str = "models/cmu-small/denoiser";
+
+/// The VAE folder a denoiser's config names: as written when it exists (an absolute path,
+/// or one relative to the working directory), else relative to the denoiser folder, so
+/// a model folder pair can be moved together.
+pub fn recorded_vae_dir(model_dir: &Path, recorded: &str) -> PathBuf {
+    let p = PathBuf::from(recorded);
+    if p.is_relative() && !p.exists() {
+        model_dir.join(p)
+    } else {
+        p
+    }
+}
+
 /// `hint generate` arguments.
 #[derive(Args, Debug)]
 pub struct GenerateArgs {
-    /// Denoiser folder (`hint train diffusion` output's `model/`).
-    #[arg(long, default_value = "runs/stage2/model")]
+    /// Denoiser folder (`hint train diffusion` output's `model/`); the default is the
+    /// small model trained on the CMU pairs that ships with hint.
+    #[arg(long, default_value = DEFAULT_MODEL)]
     pub model: PathBuf,
     /// VAE folder (default: the one the denoiser was trained with).
     #[arg(long)]
@@ -112,7 +130,10 @@ pub fn run(a: GenerateArgs) -> Result<(), String> {
     }
     let sampler = Sampler::parse(&a.sampler)?;
     let (model, meta) = crate::hint::denoiser::Denoiser::load(&a.model)?;
-    let vae_dir = a.vae.clone().unwrap_or_else(|| PathBuf::from(&meta.vae));
+    let vae_dir = a
+        .vae
+        .clone()
+        .unwrap_or_else(|| recorded_vae_dir(&a.model, &meta.vae));
     let vae = load_vae(&vae_dir).map_err(|e| format!("{e} (pass --vae)"))?;
     let history: Vec<Vec<Pose>> = if a.history.len() == 1 && a.history[0] == "rest" {
         rest_histories_for(&vae, a.persons, 0.6)
