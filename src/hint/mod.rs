@@ -20,6 +20,7 @@ pub mod skeleton;
 pub mod text;
 pub mod train_diffusion;
 pub mod train_diffusion_cli;
+pub mod train_diffusion_val;
 pub mod train_vae;
 pub mod train_vae_cli;
 pub mod vae;

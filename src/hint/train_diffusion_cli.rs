@@ -5,25 +5,38 @@
 //! augmentation with probability ½, random person order, a random caption of the clip).
 //! AdamW (PyTorch defaults), learning rate linearly decayed to zero, global grad-norm
 //! clipping at 1. The three phases of [`HistorySchedule::thirds`] (Table B-3's equal
-//! stages) scale to `--steps`. Every `--val-every` steps the denoising and decoded
-//! reconstruction losses on fixed validation windows (ground-truth history, fixed seeds)
-//! go to `log.jsonl`. At run boundaries every `--ckpt-every` steps the model (`model/`)
-//! and the training state (`train.safetensors`: weights, AdamW moments, RNG, step) are
-//! written atomically; `--resume` continues from it bit for bit. No EMA: the short CPU
-//! runs this targets are shorter than the 0.999 EMA's horizon.
+//! stages) scale to `--steps`.
+//!
+//! Validation ([`crate::hint::train_diffusion_val`]) every `--val-every` steps, on two
+//! fixed sets of `--val-windows` scene windows with ground-truth histories: the val
+//! clips, and the same number of training windows ("train-fit", to tell under- from
+//! over-fitting). Each reports the latent denoising loss and MPJPE in metres of the full
+//! guided sampler's decoded future and of x̂₀ at a low step, beside the VAE's own floor
+//! (computed once). Everything goes to `OUT/log.jsonl`, one JSON object per validation.
+//!
+//! At run boundaries every `--ckpt-every` steps the model (`model/`) and the training
+//! state (`train.safetensors`: weights, AdamW moments, RNG, step) are written atomically
+//! (temporary file, then rename); `--resume` continues from it bit for bit, and refuses
+//! a checkpoint written with another preset, condition set or `--steps`. A run never
+//! starts over an existing checkpoint without `--resume`. No EMA: the short CPU runs
+//! this targets are shorter than the 0.999 EMA's horizon. [`train`] is the library entry
+//! point of the command.
 
 use crate::hint::conditions::{ConditionSwitches, TextCondition};
 use crate::hint::dataset::{load_split, Clip, MotionSource, Split};
-use crate::hint::denoiser::{Denoiser, DenoiserConfig};
+use crate::hint::denoiser::{Denoiser, DenoiserConfig, ARCHITECTURE};
 use crate::hint::diffusion::Diffusion;
 use crate::hint::generate::MotionCodec;
 use crate::hint::history_schedule::HistorySchedule;
 use crate::hint::text::cache::CaptionCache;
 use crate::hint::text::TextEncoder;
-use crate::hint::train_diffusion::{predicted_histories, step_loss, SceneRows, StepConfig};
+use crate::hint::train_diffusion::{
+    predicted_histories, step_loss, SceneRows, StepConfig, StepLosses,
+};
+use crate::hint::train_diffusion_val::{ValWindows, Validation};
 use crate::hint::vae::MotionVae;
 use crate::nn::checkpoint::{self, TrainingState};
-use crate::nn::module::{adamw_step, named_params, snapshot, take_grads, Ctx};
+use crate::nn::module::{adamw_step, assign, named_params, shapes, snapshot, take_grads, Ctx};
 use crate::nn::optim::{clip_grad_norm_named, AdamW, AdamWConfig};
 use crate::nn::schedule::LrSchedule;
 use crate::tensor::SeededRng;
@@ -69,6 +82,9 @@ pub struct TrainDiffusionArgs {
     /// Validate every N steps.
     #[arg(long, default_value_t = 100)]
     pub val_every: u64,
+    /// Scene windows per validation set (the val clips, and as many training windows).
+    #[arg(long, default_value_t = 16)]
+    pub val_windows: usize,
     /// Checkpoint at the first run boundary after every N steps.
     #[arg(long, default_value_t = 200)]
     pub ckpt_every: u64,
@@ -85,6 +101,9 @@ pub struct TrainDiffusionArgs {
     #[arg(long)]
     pub text_encoder: Option<PathBuf>,
 }
+
+/// Seed of the validation passes' draws (the train-fit set uses the next one).
+const VAL_SEED: u64 = 777;
 
 /// Encodes captions once (through the on-disk cache) and keeps them.
 pub struct TextTable {
@@ -211,16 +230,193 @@ fn draw_run(
         .collect())
 }
 
-/// Runs `hint train diffusion`.
+/// What a `hint train diffusion` call did (for the caller and the tests).
+#[derive(Clone, Debug)]
+pub struct Stage2Report {
+    /// Steps completed, counting those of a resumed checkpoint.
+    pub steps: u64,
+    /// The losses of every step this call ran, in order.
+    pub losses: Vec<StepLosses>,
+    /// The last validation on the validation clips (NaN before the first).
+    pub val: Validation,
+    /// The last validation on the fixed training windows (train-fit).
+    pub fit: Validation,
+    /// The VAE floor on the validation windows (MPJPE of `Dec(μ)`, m).
+    pub vae_val_mpjpe: f32,
+    /// The VAE floor on the train-fit windows (m).
+    pub vae_fit_mpjpe: f32,
+}
+
+/// Runs `hint train diffusion` and prints its summary.
 pub fn run(a: TrainDiffusionArgs) -> Result<(), String> {
-    let vae = load_vae(&a.vae)?;
-    let vae_dir =
-        std::fs::canonicalize(&a.vae).map_err(|e| format!("--vae {}: {e}", a.vae.display()))?;
-    let mut config = DenoiserConfig::preset(&a.preset, vae.config.latent_dim)?;
-    config.switches = ConditionSwitches::without(&a.without)?;
+    let r = train(&a)?;
+    println!(
+        "trained {} steps; val denoising loss {:.4}; MPJPE val / train-fit: sampled {:.4} / {:.4} m, \
+         x̂₀ {:.4} / {:.4} m, VAE floor {:.4} / {:.4} m; model in {}",
+        r.steps,
+        r.val.denoise,
+        r.val.sampled_mpjpe,
+        r.fit.sampled_mpjpe,
+        r.val.x0_mpjpe,
+        r.fit.x0_mpjpe,
+        r.vae_val_mpjpe,
+        r.vae_fit_mpjpe,
+        a.out.join("model").display()
+    );
+    Ok(())
+}
+
+/// Checks the numeric arguments.
+fn check_args(a: &TrainDiffusionArgs) -> Result<(), String> {
     if a.batch == 0 || a.run_len == 0 || a.steps == 0 {
         return Err("--batch, --run-len and --steps must be positive".into());
     }
+    if a.val_every == 0 || a.ckpt_every == 0 || a.val_windows == 0 {
+        return Err("--val-every, --ckpt-every and --val-windows must be positive".into());
+    }
+    if !(a.lr.is_finite() && a.lr > 0.0) {
+        return Err(format!("--lr {}: must be a positive number", a.lr));
+    }
+    // Checkpoints sit at run boundaries (a run's later windows depend on the
+    // predicted histories of its earlier ones), so a stop elsewhere could not resume.
+    if a.stop_at.is_some_and(|s| s % a.run_len as u64 != 0) {
+        return Err(format!(
+            "--stop-at must be a multiple of --run-len {} (checkpoints sit at run boundaries)",
+            a.run_len
+        ));
+    }
+    Ok(())
+}
+
+/// Sizes of a denoiser config, for messages.
+fn describe(c: &DenoiserConfig) -> String {
+    format!(
+        "d {}, {} blocks, {} heads, ff {}, d_z {}, {} steps, switches {:?}",
+        c.hidden, c.blocks, c.heads, c.ff, c.latent_dim, c.diffusion_steps, c.switches
+    )
+}
+
+/// Loads `ckpt` into `params` after checking it was written by a run with the same
+/// config and schedule length; returns the optimiser, RNG and step.
+fn resume_from(
+    ckpt: &Path,
+    params: &[(String, crate::autograd::Var)],
+    a: &TrainDiffusionArgs,
+    config: &DenoiserConfig,
+    vae_dir: &Path,
+) -> Result<(AdamW, SeededRng, u64), String> {
+    let ck = checkpoint::load(ckpt).map_err(|e| e.to_string())?;
+    let what = ckpt.display();
+    if ck.config.architecture != ARCHITECTURE {
+        return Err(format!(
+            "{what}: architecture {:?} is not a Stage II denoiser ({ARCHITECTURE})",
+            ck.config.architecture
+        ));
+    }
+    let saved: DenoiserConfig = serde_json::from_value(ck.config.hyperparameters["config"].clone())
+        .map_err(|e| format!("{what}: no readable denoiser config: {e}"))?;
+    if saved != *config {
+        return Err(format!(
+            "{what}: written by a run with --preset {:?} ({}); this run asks for --preset {:?} \
+             ({}): resume with the same --preset and --without, or choose another --out",
+            ck.config.preset,
+            describe(&saved),
+            a.preset,
+            describe(config)
+        ));
+    }
+    let tr = ck
+        .training
+        .as_ref()
+        .ok_or_else(|| format!("{what}: not a training checkpoint (no optimiser state)"))?;
+    let total = tr.extra.get("total_steps").and_then(|v| v.as_u64());
+    if total != Some(a.steps) {
+        return Err(format!(
+            "{what}: its learning-rate and history schedules span {} steps, this run asks for \
+             --steps {}; resume with the same --steps",
+            total.map_or("an unknown number of".into(), |t| t.to_string()),
+            a.steps
+        ));
+    }
+    let saved_vae = ck.config.hyperparameters["vae"].as_str().unwrap_or("");
+    if saved_vae != vae_dir.to_string_lossy() {
+        eprintln!(
+            "warning: {what} was trained on the VAE at {saved_vae:?}, this run loads {}",
+            vae_dir.display()
+        );
+    }
+    ck.expect_params(&shapes(params))
+        .map_err(|e| e.to_string())?;
+    assign(params, &ck.params);
+    Ok((
+        tr.optimizer.clone(),
+        SeededRng::from_state(tr.rng_state),
+        tr.step,
+    ))
+}
+
+/// Opens `OUT/log.jsonl`: a fresh run starts it empty; a resumed one keeps the lines
+/// up to the checkpoint's step (a crashed run may have logged past it) and appends.
+fn open_log(path: &Path, resumed_step: Option<u64>) -> Result<std::fs::File, String> {
+    let keep = match resumed_step {
+        None => String::new(),
+        Some(step) => match std::fs::read_to_string(path) {
+            Ok(text) => text
+                .lines()
+                .filter(|l| {
+                    serde_json::from_str::<serde_json::Value>(l)
+                        .ok()
+                        .and_then(|v| v["step"].as_u64())
+                        .is_some_and(|s| s <= step)
+                })
+                .map(|l| format!("{l}\n"))
+                .collect(),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => String::new(),
+            Err(e) => return Err(format!("{}: cannot read: {e}", path.display())),
+        },
+    };
+    crate::hint::io::write_atomic(path, keep.as_bytes())?;
+    std::fs::OpenOptions::new()
+        .append(true)
+        .open(path)
+        .map_err(|e| format!("{}: cannot open: {e}", path.display()))
+}
+
+/// Trains (or continues) Stage II as `hint train diffusion` does: the library entry
+/// point of the command (module docs).
+pub fn train(a: &TrainDiffusionArgs) -> Result<Stage2Report, String> {
+    check_args(a)?;
+    let mut config = DenoiserConfig::preset(&a.preset, 0)?;
+    config.switches = ConditionSwitches::without(&a.without)?;
+    let vae = load_vae(&a.vae).map_err(|e| format!("--vae {}: {e}", a.vae.display()))?;
+    config.latent_dim = vae.config.latent_dim;
+    let vae_dir =
+        std::fs::canonicalize(&a.vae).map_err(|e| format!("--vae {}: {e}", a.vae.display()))?;
+    let ckpt = a.out.join("train.safetensors");
+    if a.resume && !ckpt.is_file() {
+        return Err(format!(
+            "--resume: no checkpoint {} to continue (drop --resume to start a new run)",
+            ckpt.display()
+        ));
+    }
+    if !a.resume && ckpt.exists() {
+        return Err(format!(
+            "{} holds an earlier run's checkpoint: pass --resume to continue it, or choose \
+             another --out",
+            ckpt.display()
+        ));
+    }
+    let model = Denoiser::new(config, a.seed);
+    let params = named_params(&model, "");
+    let (mut opt, mut rng, mut step) = if a.resume {
+        resume_from(&ckpt, &params, a, &config, &vae_dir)?
+    } else {
+        (
+            AdamW::new(AdamWConfig::default()),
+            SeededRng::new(a.seed ^ 0xd1ff_5eed),
+            0,
+        )
+    };
     let train = load_clips(&a.data, Split::Train)?;
     let val = load_clips(&a.data, Split::Val)?;
     if train.is_empty() {
@@ -229,52 +425,28 @@ pub fn run(a: TrainDiffusionArgs) -> Result<(), String> {
     let mut texts = TextTable::open(a.text_encoder.as_deref())?;
     std::fs::create_dir_all(&a.out)
         .map_err(|e| format!("{}: cannot create: {e}", a.out.display()))?;
-    let ckpt = a.out.join("train.safetensors");
-    let model = Denoiser::new(config, a.seed);
-    let params = named_params(&model, "");
-    let (mut opt, mut rng, mut step) = if a.resume && ckpt.is_file() {
-        let ck = checkpoint::load_into(&ckpt, &params).map_err(|e| e.to_string())?;
-        let tr = ck
-            .training
-            .ok_or_else(|| format!("{}: not a training checkpoint", ckpt.display()))?;
-        (tr.optimizer, SeededRng::from_state(tr.rng_state), tr.step)
-    } else {
-        (
-            AdamW::new(AdamWConfig::default()),
-            SeededRng::new(a.seed ^ 0xd1ff_5eed),
-            0,
-        )
-    };
-    // Fixed validation windows (ground-truth histories), drawn from their own seed.
-    let mut vrng = SeededRng::new(12345);
+    let mut log = open_log(&a.out.join("log.jsonl"), a.resume.then_some(step))?;
+    let mp = config.max_partners;
     let val_src = if val.is_empty() { &train } else { &val };
-    let val_runs: Vec<SceneRows> = (0..16)
-        .map(|_| draw_run(val_src, 1, &mut vrng, &vae, &mut texts).map(|mut r| r.remove(0)))
-        .collect::<Result<_, _>>()?;
+    let val_set = ValWindows::from_clips(val_src, a.val_windows, &vae, mp, |c| texts.get(c))?;
+    let fit_set = ValWindows::from_clips(&train, a.val_windows, &vae, mp, |c| texts.get(c))?;
+    let (vae_val, vae_fit) = (val_set.vae_floor(&vae), fit_set.vae_floor(&vae));
     let mut cfg = StepConfig::paper(config.diffusion_steps);
     cfg.weights.penetration = a.penetration;
     let diffusion = Diffusion::cosine(config.diffusion_steps);
+    let low_t = config.diffusion_steps / 5;
+    let validate = |model: &Denoiser| {
+        (
+            val_set.validate(model, &vae, &diffusion, &cfg, low_t, VAL_SEED),
+            fit_set.validate(model, &vae, &diffusion, &cfg, low_t, VAL_SEED + 1),
+        )
+    };
     let schedule = HistorySchedule::thirds(a.steps);
     let lr = LrSchedule::LinearToZero {
         lr: a.lr,
         total_steps: a.steps,
     };
     let stop = a.stop_at.unwrap_or(a.steps).min(a.steps);
-    let bar = indicatif::ProgressBar::new(a.steps);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{elapsed_precise} [{bar:30}] {pos}/{len} {per_sec} ETA {eta} {msg}",
-        )
-        .map_err(|e| e.to_string())?,
-    );
-    bar.set_position(step);
-    let mut log = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(a.out.join("log.jsonl"))
-        .map_err(|e| format!("{}: cannot open log: {e}", a.out.display()))?;
-    let mut last_ckpt = step;
-    let mut val_loss = f32::NAN;
     println!(
         "denoiser {} ({} parameters), {} train / {} val clips, VAE {}",
         a.preset,
@@ -283,6 +455,34 @@ pub fn run(a: TrainDiffusionArgs) -> Result<(), String> {
         val.len(),
         vae_dir.display()
     );
+    println!(
+        "validation: {} val rows, {} train-fit rows; VAE floor (Dec of the encoder mean) \
+         MPJPE {vae_val:.4} m val, {vae_fit:.4} m train-fit; x̂₀ metric at t = {low_t}",
+        val_set.rows(),
+        fit_set.rows()
+    );
+    let bar = indicatif::ProgressBar::new(a.steps);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{elapsed_precise} [{bar:30}] {pos}/{len} {per_sec} ETA {eta} {msg}",
+        )
+        .map_err(|e| e.to_string())?,
+    );
+    bar.set_position(step);
+    let nan = Validation {
+        denoise: f32::NAN,
+        rec: f32::NAN,
+        sampled_mpjpe: f32::NAN,
+        x0_mpjpe: f32::NAN,
+    };
+    let (mut v, mut f) = if step >= stop {
+        // Nothing left to train: report the checkpoint as it is.
+        validate(&model)
+    } else {
+        (nan, nan)
+    };
+    let mut losses = Vec::new();
+    let mut last_ckpt = step;
     while step < stop {
         let mut batch: Vec<Vec<SceneRows>> = (0..a.batch)
             .map(|_| draw_run(&train, a.run_len, &mut rng, &vae, &mut texts))
@@ -296,6 +496,7 @@ pub fn run(a: TrainDiffusionArgs) -> Result<(), String> {
             let gnorm = clip_grad_norm_named(&mut g, 1.0);
             adamw_step(&mut opt, lr.lr(step), &params, &g);
             step += 1;
+            losses.push(nums);
             if k + 1 < a.run_len {
                 let use_pred = schedule.draw(step, scenes.len(), &mut rng);
                 let mut next: Vec<SceneRows> = batch.iter().map(|r| r[k + 1].clone()).collect();
@@ -307,33 +508,28 @@ pub fn run(a: TrainDiffusionArgs) -> Result<(), String> {
                 }
             }
             if step % a.val_every == 0 || step == stop {
-                let mut vr = SeededRng::new(777);
-                let mut vcfg = cfg;
-                vcfg.text_drop = 0.0;
-                let (_, v) = step_loss(
-                    &model,
-                    &vae,
-                    &diffusion,
-                    &val_runs,
-                    &vcfg,
-                    &Ctx::eval(),
-                    &mut vr,
-                );
-                val_loss = v.denoise;
-                let line = serde_json::json!({"step": step, "loss": nums.total, "denoise": nums.denoise,
-                    "rec": nums.rec, "interaction": nums.interaction, "val_denoise": v.denoise,
-                    "val_rec": v.rec, "lr": lr.lr(step - 1), "p_pred": schedule.predicted_probability(step)});
+                (v, f) = validate(&model);
+                let line = serde_json::json!({"step": step, "loss": nums.total,
+                    "denoise": nums.denoise, "rec": nums.rec, "interaction": nums.interaction,
+                    "grad_norm": gnorm, "lr": lr.lr(step - 1),
+                    "p_pred": schedule.predicted_probability(step),
+                    "val_denoise": v.denoise, "val_rec": v.rec, "val_mpjpe": v.sampled_mpjpe,
+                    "val_x0_mpjpe": v.x0_mpjpe, "fit_denoise": f.denoise,
+                    "fit_mpjpe": f.sampled_mpjpe, "fit_x0_mpjpe": f.x0_mpjpe,
+                    "vae_val_mpjpe": vae_val, "vae_fit_mpjpe": vae_fit, "x0_t": low_t});
                 writeln!(log, "{line}").map_err(|e| format!("log.jsonl: {e}"))?;
             }
             bar.set_message(format!(
-                "loss {:.4} (x0 {:.4} rec {:.4} ia {:.2e}) |g| {:.2} p_pred {:.2} val {:.4}",
+                "loss {:.4} (x0 {:.4} rec {:.4} ia {:.2e}) |g| {gnorm:.2} p_pred {:.2} | val x0 \
+                 {:.4} MPJPE {:.3} m (fit {:.3}, VAE {vae_val:.3})",
                 nums.total,
                 nums.denoise,
                 nums.rec,
                 nums.interaction,
-                gnorm,
                 schedule.predicted_probability(step),
-                val_loss
+                v.denoise,
+                v.sampled_mpjpe,
+                f.sampled_mpjpe,
             ));
             bar.set_position(step);
             if step >= stop {
@@ -348,8 +544,8 @@ pub fn run(a: TrainDiffusionArgs) -> Result<(), String> {
                 ema: None,
                 extra: serde_json::json!({"total_steps": a.steps}),
             };
-            let cfgm = crate::nn::checkpoint::ModelConfig {
-                architecture: crate::hint::denoiser::ARCHITECTURE.into(),
+            let cfgm = checkpoint::ModelConfig {
+                architecture: ARCHITECTURE.into(),
                 preset: a.preset.clone(),
                 hyperparameters: serde_json::json!({"config": config, "vae": vae_dir.to_string_lossy()}),
                 normalisation: Default::default(),
@@ -361,9 +557,12 @@ pub fn run(a: TrainDiffusionArgs) -> Result<(), String> {
         }
     }
     bar.finish();
-    println!(
-        "trained {step} steps; val denoising loss {val_loss:.4}; model in {}",
-        a.out.join("model").display()
-    );
-    Ok(())
+    Ok(Stage2Report {
+        steps: step,
+        losses,
+        val: v,
+        fit: f,
+        vae_val_mpjpe: vae_val,
+        vae_fit_mpjpe: vae_fit,
+    })
 }
