@@ -188,7 +188,15 @@ fn resume_is_bit_exact_on_one_and_two_threads() {
     let steps: Vec<u64> = lines.iter().map(|v| v["step"].as_u64().unwrap()).collect();
     assert_eq!(steps, [2, 4, 6, 8]);
     for v in &lines {
-        for k in ["val_mpjpe", "val_x0_mpjpe", "fit_mpjpe", "vae_val_mpjpe"] {
+        for k in [
+            "val_mpjpe",
+            "val_x0_mpjpe",
+            "val_x0_last_mpjpe",
+            "fit_mpjpe",
+            "fit_x0_last_mpjpe",
+            "vae_val_mpjpe",
+            "vae_zero_fit_mpjpe",
+        ] {
             let m = v[k].as_f64().unwrap();
             assert!(m > 0.0 && m < 3.0, "{k} = {m} m");
         }

@@ -11,8 +11,9 @@
 //! fixed sets of `--val-windows` scene windows with ground-truth histories: the val
 //! clips, and the same number of training windows ("train-fit", to tell under- from
 //! over-fitting). Each reports the latent denoising loss and MPJPE in metres of the full
-//! guided sampler's decoded future and of x̂₀ at a low step, beside the VAE's own floor
-//! (computed once). Everything goes to `OUT/log.jsonl`, one JSON object per validation.
+//! guided sampler's decoded future and of x̂₀ at a low and at the last step, beside the
+//! VAE's own baselines (computed once). Everything goes to `OUT/log.jsonl`, one JSON
+//! object per validation.
 //!
 //! At run boundaries every `--ckpt-every` steps the model (`model/`) and the training
 //! state (`train.safetensors`: weights, AdamW moments, RNG, step) are written atomically
@@ -33,7 +34,7 @@ use crate::hint::text::TextEncoder;
 use crate::hint::train_diffusion::{
     predicted_histories, step_loss, SceneRows, StepConfig, StepLosses,
 };
-use crate::hint::train_diffusion_val::{ValWindows, Validation};
+use crate::hint::train_diffusion_val::{Baselines, ValWindows, Validation};
 use crate::hint::vae::MotionVae;
 use crate::nn::checkpoint::{self, TrainingState};
 use crate::nn::module::{adamw_step, assign, named_params, shapes, snapshot, take_grads, Ctx};
@@ -241,27 +242,37 @@ pub struct Stage2Report {
     pub val: Validation,
     /// The last validation on the fixed training windows (train-fit).
     pub fit: Validation,
-    /// The VAE floor on the validation windows (MPJPE of `Dec(μ)`, m).
-    pub vae_val_mpjpe: f32,
-    /// The VAE floor on the train-fit windows (m).
-    pub vae_fit_mpjpe: f32,
+    /// The VAE baselines on the validation windows.
+    pub vae_val: Baselines,
+    /// The VAE baselines on the train-fit windows.
+    pub vae_fit: Baselines,
 }
 
 /// Runs `hint train diffusion` and prints its summary.
 pub fn run(a: TrainDiffusionArgs) -> Result<(), String> {
     let r = train(&a)?;
+    let model = a.out.join("model");
+    let saved = if model.is_dir() {
+        format!("model in {}", model.display())
+    } else {
+        "no model saved".to_string()
+    };
     println!(
         "trained {} steps; val denoising loss {:.4}; MPJPE val / train-fit: sampled {:.4} / {:.4} m, \
-         x̂₀ {:.4} / {:.4} m, VAE floor {:.4} / {:.4} m; model in {}",
+         x̂₀ at a low step {:.4} / {:.4} m, at the last step {:.4} / {:.4} m (VAE floor {:.4} / \
+         {:.4} m, Dec(0) {:.4} / {:.4} m); {saved}",
         r.steps,
         r.val.denoise,
         r.val.sampled_mpjpe,
         r.fit.sampled_mpjpe,
         r.val.x0_mpjpe,
         r.fit.x0_mpjpe,
-        r.vae_val_mpjpe,
-        r.vae_fit_mpjpe,
-        a.out.join("model").display()
+        r.val.x0_last_mpjpe,
+        r.fit.x0_last_mpjpe,
+        r.vae_val.floor,
+        r.vae_fit.floor,
+        r.vae_val.zero,
+        r.vae_fit.zero,
     );
     Ok(())
 }
@@ -430,7 +441,7 @@ pub fn train(a: &TrainDiffusionArgs) -> Result<Stage2Report, String> {
     let val_src = if val.is_empty() { &train } else { &val };
     let val_set = ValWindows::from_clips(val_src, a.val_windows, &vae, mp, |c| texts.get(c))?;
     let fit_set = ValWindows::from_clips(&train, a.val_windows, &vae, mp, |c| texts.get(c))?;
-    let (vae_val, vae_fit) = (val_set.vae_floor(&vae), fit_set.vae_floor(&vae));
+    let (vae_val, vae_fit) = (val_set.baselines(&vae), fit_set.baselines(&vae));
     let mut cfg = StepConfig::paper(config.diffusion_steps);
     cfg.weights.penetration = a.penetration;
     let diffusion = Diffusion::cosine(config.diffusion_steps);
@@ -456,10 +467,15 @@ pub fn train(a: &TrainDiffusionArgs) -> Result<Stage2Report, String> {
         vae_dir.display()
     );
     println!(
-        "validation: {} val rows, {} train-fit rows; VAE floor (Dec of the encoder mean) \
-         MPJPE {vae_val:.4} m val, {vae_fit:.4} m train-fit; x̂₀ metric at t = {low_t}",
+        "validation: {} val rows, {} train-fit rows, x̂₀ at t = {low_t} and {}; VAE MPJPE \
+         val / train-fit: floor Dec(μ) {:.4} / {:.4} m, Dec(0) {:.4} / {:.4} m",
         val_set.rows(),
-        fit_set.rows()
+        fit_set.rows(),
+        config.diffusion_steps - 1,
+        vae_val.floor,
+        vae_fit.floor,
+        vae_val.zero,
+        vae_fit.zero
     );
     let bar = indicatif::ProgressBar::new(a.steps);
     bar.set_style(
@@ -469,17 +485,11 @@ pub fn train(a: &TrainDiffusionArgs) -> Result<Stage2Report, String> {
         .map_err(|e| e.to_string())?,
     );
     bar.set_position(step);
-    let nan = Validation {
-        denoise: f32::NAN,
-        rec: f32::NAN,
-        sampled_mpjpe: f32::NAN,
-        x0_mpjpe: f32::NAN,
-    };
     let (mut v, mut f) = if step >= stop {
         // Nothing left to train: report the checkpoint as it is.
         validate(&model)
     } else {
-        (nan, nan)
+        (Validation::nan(), Validation::nan())
     };
     let mut losses = Vec::new();
     let mut last_ckpt = step;
@@ -514,14 +524,17 @@ pub fn train(a: &TrainDiffusionArgs) -> Result<Stage2Report, String> {
                     "grad_norm": gnorm, "lr": lr.lr(step - 1),
                     "p_pred": schedule.predicted_probability(step),
                     "val_denoise": v.denoise, "val_rec": v.rec, "val_mpjpe": v.sampled_mpjpe,
-                    "val_x0_mpjpe": v.x0_mpjpe, "fit_denoise": f.denoise,
-                    "fit_mpjpe": f.sampled_mpjpe, "fit_x0_mpjpe": f.x0_mpjpe,
-                    "vae_val_mpjpe": vae_val, "vae_fit_mpjpe": vae_fit, "x0_t": low_t});
+                    "val_x0_mpjpe": v.x0_mpjpe, "val_x0_last_mpjpe": v.x0_last_mpjpe,
+                    "fit_denoise": f.denoise, "fit_mpjpe": f.sampled_mpjpe,
+                    "fit_x0_mpjpe": f.x0_mpjpe, "fit_x0_last_mpjpe": f.x0_last_mpjpe,
+                    "vae_val_mpjpe": vae_val.floor, "vae_fit_mpjpe": vae_fit.floor,
+                    "vae_zero_val_mpjpe": vae_val.zero, "vae_zero_fit_mpjpe": vae_fit.zero,
+                    "x0_t": low_t});
                 writeln!(log, "{line}").map_err(|e| format!("log.jsonl: {e}"))?;
             }
             bar.set_message(format!(
                 "loss {:.4} (x0 {:.4} rec {:.4} ia {:.2e}) |g| {gnorm:.2} p_pred {:.2} | val x0 \
-                 {:.4} MPJPE {:.3} m (fit {:.3}, VAE {vae_val:.3})",
+                 {:.4} | MPJPE val/fit m: sampled {:.3}/{:.3} guess {:.3}/{:.3} floor {:.3}",
                 nums.total,
                 nums.denoise,
                 nums.rec,
@@ -530,6 +543,9 @@ pub fn train(a: &TrainDiffusionArgs) -> Result<Stage2Report, String> {
                 v.denoise,
                 v.sampled_mpjpe,
                 f.sampled_mpjpe,
+                v.x0_last_mpjpe,
+                f.x0_last_mpjpe,
+                vae_val.floor,
             ));
             bar.set_position(step);
             if step >= stop {
@@ -562,7 +578,7 @@ pub fn train(a: &TrainDiffusionArgs) -> Result<Stage2Report, String> {
         losses,
         val: v,
         fit: f,
-        vae_val_mpjpe: vae_val,
-        vae_fit_mpjpe: vae_fit,
+        vae_val,
+        vae_fit,
     })
 }

@@ -7,12 +7,21 @@
 //! MPJPE in metres:
 //!
 //! - `sampled`: the full sampler (all S reverse steps, classifier-free guidance as in
-//!   generation, [`SampleOptions::default`]) from fixed seeds, decoded, against the
+//!   generation, [`SampleOptions::default`]) from a fixed seed, decoded, against the
 //!   ground-truth future;
 //! - `x0`: one denoiser call at a low step `t` on `q_sample(μ/σ_z, t, ε)` (fixed ε),
-//!   decoded;
-//! - the VAE floor ([`ValWindows::vae_floor`]): `Dec(μ, h)` with `μ = Enc(h, f)`, which
-//!   no denoiser can beat on average; computed once.
+//!   decoded: does the denoiser keep what the noisy latent still says?
+//! - `x0_last`: the same at t = S − 1 (almost pure noise): the model's one-shot guess
+//!   of the future from the conditions alone;
+//! - two VAE baselines ([`ValWindows::baselines`]), computed once: the floor
+//!   `Dec(μ, h)` with `μ = Enc(h, f)`, which no latent beats on average, and
+//!   `Dec(0, h)`, what ignoring the future gives.
+//!
+//! Reading them: `x0` should approach the floor, `x0_last` should fall below `Dec(0)`.
+//! `sampled` compares one sample with one ground truth: where the future is uncertain
+//! a good sampler spreads its samples and a mean guess does not, so `sampled` stays
+//! above `x0_last` even for a perfect model, and an under-dispersed sampler scores
+//! better than a faithful one. Read it for trends and divergence, not as a target.
 //!
 //! Every row is one person of a scene window with its ground-truth history. Positions
 //! are the first `3·J` channels of the de-normalised D-wide frames, each person in its
@@ -102,6 +111,30 @@ pub struct Validation {
     pub sampled_mpjpe: f32,
     /// MPJPE (m) of the decoded x̂₀ at the low step.
     pub x0_mpjpe: f32,
+    /// MPJPE (m) of the decoded x̂₀ at the last step S − 1.
+    pub x0_last_mpjpe: f32,
+}
+
+impl Validation {
+    /// Every number NaN: no validation has run yet.
+    pub fn nan() -> Validation {
+        Validation {
+            denoise: f32::NAN,
+            rec: f32::NAN,
+            sampled_mpjpe: f32::NAN,
+            x0_mpjpe: f32::NAN,
+            x0_last_mpjpe: f32::NAN,
+        }
+    }
+}
+
+/// The VAE's own MPJPE (m) on a validation set, independent of the denoiser.
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct Baselines {
+    /// `Dec(μ, h)`, μ the encoder mean of the ground truth: the floor.
+    pub floor: f32,
+    /// `Dec(0, h)`: the decoder given the history alone.
+    pub zero: f32,
 }
 
 /// A fixed set of validation windows, batched once.
@@ -181,13 +214,37 @@ impl ValWindows {
         (*mu.value()).clone()
     }
 
-    /// The VAE floor: MPJPE (m) of `Dec(Enc_μ(h, f), h)`.
-    pub fn vae_floor(&self, codec: &dyn MotionCodec) -> f32 {
+    /// The VAE baselines of this set.
+    pub fn baselines(&self, codec: &dyn MotionCodec) -> Baselines {
         let mu = self.posterior_means(codec);
-        self.decode_mpjpe(codec, mu)
+        let zero = Tensor::zeros(mu.shape());
+        Baselines {
+            floor: self.decode_mpjpe(codec, mu),
+            zero: self.decode_mpjpe(codec, zero),
+        }
     }
 
-    /// One validation pass. `low_t` is the step of the x̂₀ metric; `seed` fixes every
+    /// MPJPE (m) of the decoded x̂₀ at step `t` from `x0` `[R, d_z]` (scaled latents).
+    #[allow(clippy::too_many_arguments)]
+    fn x0_mpjpe(
+        &self,
+        model: &Denoiser,
+        codec: &dyn MotionCodec,
+        diffusion: &Diffusion,
+        x0: &Tensor,
+        t: usize,
+        rng: &mut SeededRng,
+    ) -> f32 {
+        let t = vec![t.min(diffusion.steps() - 1); self.rows()];
+        let noise = Tensor::from_vec(rng.normal_vec(x0.numel()), x0.shape());
+        let xt = diffusion.q_sample(x0, &t, &noise);
+        let x0_hat = no_grad(|| model.forward(&Ctx::eval(), &Var::constant(xt), &t, &self.conds));
+        let sd = codec.latent_std();
+        let z: Vec<f32> = x0_hat.value().data().iter().map(|v| v * sd).collect();
+        self.decode_mpjpe(codec, Tensor::from_vec(z, x0.shape()))
+    }
+
+    /// One validation pass. `low_t` is the step of the `x0` metric; `seed` fixes every
     /// random draw, so two passes differ only by the weights.
     pub fn validate(
         &self,
@@ -222,21 +279,16 @@ impl ValWindows {
             &mut rng,
         );
         let sampled_mpjpe = self.decode_mpjpe(codec, z);
-        // x̂₀ at the low step, from the posterior mean (no VAE sampling noise).
-        let r = self.rows();
+        // x̂₀ from the posterior mean (no VAE sampling noise in the target).
         let mu = self.posterior_means(codec);
         let x0 = Tensor::from_vec(mu.data().iter().map(|m| m / sd).collect(), mu.shape());
-        let t = vec![low_t.min(diffusion.steps() - 1); r];
-        let noise = Tensor::from_vec(rng.normal_vec(x0.numel()), x0.shape());
-        let xt = diffusion.q_sample(&x0, &t, &noise);
-        let x0_hat = no_grad(|| model.forward(&Ctx::eval(), &Var::constant(xt), &t, &self.conds));
-        let z: Vec<f32> = x0_hat.value().data().iter().map(|v| v * sd).collect();
-        let x0_mpjpe = self.decode_mpjpe(codec, Tensor::from_vec(z, mu.shape()));
+        let last = diffusion.steps() - 1;
         Validation {
             denoise: losses.denoise,
             rec: losses.rec,
             sampled_mpjpe,
-            x0_mpjpe,
+            x0_mpjpe: self.x0_mpjpe(model, codec, diffusion, &x0, low_t, &mut rng),
+            x0_last_mpjpe: self.x0_mpjpe(model, codec, diffusion, &x0, last, &mut rng),
         }
     }
 }
