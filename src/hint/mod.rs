@@ -19,6 +19,7 @@ pub mod rotations;
 pub mod skeleton;
 pub mod text;
 pub mod train_diffusion;
+pub mod train_diffusion_ckpt;
 pub mod train_diffusion_cli;
 pub mod train_diffusion_val;
 pub mod train_vae;

@@ -17,15 +17,15 @@
 //!
 //! At run boundaries every `--ckpt-every` steps the model (`model/`) and the training
 //! state (`train.safetensors`: weights, AdamW moments, RNG, step) are written atomically
-//! (temporary file, then rename); `--resume` continues from it bit for bit, and refuses
-//! a checkpoint written with another preset, condition set or `--steps`. A run never
-//! starts over an existing checkpoint without `--resume`. No EMA: the short CPU runs
-//! this targets are shorter than the 0.999 EMA's horizon. [`train`] is the library entry
-//! point of the command.
+//! (temporary file, then rename; [`crate::hint::train_diffusion_ckpt`]); `--resume`
+//! continues from it bit for bit, and refuses a checkpoint written with another preset,
+//! condition set or `--steps`. A run never starts over an existing checkpoint without
+//! `--resume`. No EMA: the short CPU runs this targets are shorter than the 0.999 EMA's
+//! horizon. [`train`] is the library entry point of the command.
 
 use crate::hint::conditions::{ConditionSwitches, TextCondition};
 use crate::hint::dataset::{load_split, Clip, MotionSource, Split};
-use crate::hint::denoiser::{Denoiser, DenoiserConfig, ARCHITECTURE};
+use crate::hint::denoiser::{Denoiser, DenoiserConfig};
 use crate::hint::diffusion::Diffusion;
 use crate::hint::generate::MotionCodec;
 use crate::hint::history_schedule::HistorySchedule;
@@ -34,10 +34,10 @@ use crate::hint::text::TextEncoder;
 use crate::hint::train_diffusion::{
     predicted_histories, step_loss, SceneRows, StepConfig, StepLosses,
 };
+use crate::hint::train_diffusion_ckpt::{self as ckpt, RunIdentity};
 use crate::hint::train_diffusion_val::{Baselines, ValWindows, Validation};
 use crate::hint::vae::MotionVae;
-use crate::nn::checkpoint::{self, TrainingState};
-use crate::nn::module::{adamw_step, assign, named_params, shapes, snapshot, take_grads, Ctx};
+use crate::nn::module::{adamw_step, named_params, take_grads, Ctx};
 use crate::nn::optim::{clip_grad_norm_named, AdamW, AdamWConfig};
 use crate::nn::schedule::LrSchedule;
 use crate::tensor::SeededRng;
@@ -299,100 +299,6 @@ fn check_args(a: &TrainDiffusionArgs) -> Result<(), String> {
     Ok(())
 }
 
-/// Sizes of a denoiser config, for messages.
-fn describe(c: &DenoiserConfig) -> String {
-    format!(
-        "d {}, {} blocks, {} heads, ff {}, d_z {}, {} steps, switches {:?}",
-        c.hidden, c.blocks, c.heads, c.ff, c.latent_dim, c.diffusion_steps, c.switches
-    )
-}
-
-/// Loads `ckpt` into `params` after checking it was written by a run with the same
-/// config and schedule length; returns the optimiser, RNG and step.
-fn resume_from(
-    ckpt: &Path,
-    params: &[(String, crate::autograd::Var)],
-    a: &TrainDiffusionArgs,
-    config: &DenoiserConfig,
-    vae_dir: &Path,
-) -> Result<(AdamW, SeededRng, u64), String> {
-    let ck = checkpoint::load(ckpt).map_err(|e| e.to_string())?;
-    let what = ckpt.display();
-    if ck.config.architecture != ARCHITECTURE {
-        return Err(format!(
-            "{what}: architecture {:?} is not a Stage II denoiser ({ARCHITECTURE})",
-            ck.config.architecture
-        ));
-    }
-    let saved: DenoiserConfig = serde_json::from_value(ck.config.hyperparameters["config"].clone())
-        .map_err(|e| format!("{what}: no readable denoiser config: {e}"))?;
-    if saved != *config {
-        return Err(format!(
-            "{what}: written by a run with --preset {:?} ({}); this run asks for --preset {:?} \
-             ({}): resume with the same --preset and --without, or choose another --out",
-            ck.config.preset,
-            describe(&saved),
-            a.preset,
-            describe(config)
-        ));
-    }
-    let tr = ck
-        .training
-        .as_ref()
-        .ok_or_else(|| format!("{what}: not a training checkpoint (no optimiser state)"))?;
-    let total = tr.extra.get("total_steps").and_then(|v| v.as_u64());
-    if total != Some(a.steps) {
-        return Err(format!(
-            "{what}: its learning-rate and history schedules span {} steps, this run asks for \
-             --steps {}; resume with the same --steps",
-            total.map_or("an unknown number of".into(), |t| t.to_string()),
-            a.steps
-        ));
-    }
-    let saved_vae = ck.config.hyperparameters["vae"].as_str().unwrap_or("");
-    if saved_vae != vae_dir.to_string_lossy() {
-        eprintln!(
-            "warning: {what} was trained on the VAE at {saved_vae:?}, this run loads {}",
-            vae_dir.display()
-        );
-    }
-    ck.expect_params(&shapes(params))
-        .map_err(|e| e.to_string())?;
-    assign(params, &ck.params);
-    Ok((
-        tr.optimizer.clone(),
-        SeededRng::from_state(tr.rng_state),
-        tr.step,
-    ))
-}
-
-/// Opens `OUT/log.jsonl`: a fresh run starts it empty; a resumed one keeps the lines
-/// up to the checkpoint's step (a crashed run may have logged past it) and appends.
-fn open_log(path: &Path, resumed_step: Option<u64>) -> Result<std::fs::File, String> {
-    let keep = match resumed_step {
-        None => String::new(),
-        Some(step) => match std::fs::read_to_string(path) {
-            Ok(text) => text
-                .lines()
-                .filter(|l| {
-                    serde_json::from_str::<serde_json::Value>(l)
-                        .ok()
-                        .and_then(|v| v["step"].as_u64())
-                        .is_some_and(|s| s <= step)
-                })
-                .map(|l| format!("{l}\n"))
-                .collect(),
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => String::new(),
-            Err(e) => return Err(format!("{}: cannot read: {e}", path.display())),
-        },
-    };
-    crate::hint::io::write_atomic(path, keep.as_bytes())?;
-    std::fs::OpenOptions::new()
-        .append(true)
-        .open(path)
-        .map_err(|e| format!("{}: cannot open: {e}", path.display()))
-}
-
 /// Trains (or continues) Stage II as `hint train diffusion` does: the library entry
 /// point of the command (module docs).
 pub fn train(a: &TrainDiffusionArgs) -> Result<Stage2Report, String> {
@@ -403,24 +309,30 @@ pub fn train(a: &TrainDiffusionArgs) -> Result<Stage2Report, String> {
     config.latent_dim = vae.config.latent_dim;
     let vae_dir =
         std::fs::canonicalize(&a.vae).map_err(|e| format!("--vae {}: {e}", a.vae.display()))?;
-    let ckpt = a.out.join("train.safetensors");
-    if a.resume && !ckpt.is_file() {
+    let ckpt_file = a.out.join(ckpt::TRAIN_FILE);
+    if a.resume && !ckpt_file.is_file() {
         return Err(format!(
             "--resume: no checkpoint {} to continue (drop --resume to start a new run)",
-            ckpt.display()
+            ckpt_file.display()
         ));
     }
-    if !a.resume && ckpt.exists() {
+    if !a.resume && ckpt_file.exists() {
         return Err(format!(
             "{} holds an earlier run's checkpoint: pass --resume to continue it, or choose \
              another --out",
-            ckpt.display()
+            ckpt_file.display()
         ));
     }
     let model = Denoiser::new(config, a.seed);
     let params = named_params(&model, "");
+    let run_id = RunIdentity {
+        preset: &a.preset,
+        config,
+        total_steps: a.steps,
+        vae_dir: &vae_dir,
+    };
     let (mut opt, mut rng, mut step) = if a.resume {
-        resume_from(&ckpt, &params, a, &config, &vae_dir)?
+        ckpt::resume(&ckpt_file, &params, &run_id)?
     } else {
         (
             AdamW::new(AdamWConfig::default()),
@@ -436,7 +348,7 @@ pub fn train(a: &TrainDiffusionArgs) -> Result<Stage2Report, String> {
     let mut texts = TextTable::open(a.text_encoder.as_deref())?;
     std::fs::create_dir_all(&a.out)
         .map_err(|e| format!("{}: cannot create: {e}", a.out.display()))?;
-    let mut log = open_log(&a.out.join("log.jsonl"), a.resume.then_some(step))?;
+    let mut log = ckpt::open_log(&a.out.join("log.jsonl"), a.resume.then_some(step))?;
     let mp = config.max_partners;
     let val_src = if val.is_empty() { &train } else { &val };
     let val_set = ValWindows::from_clips(val_src, a.val_windows, &vae, mp, |c| texts.get(c))?;
@@ -553,22 +465,7 @@ pub fn train(a: &TrainDiffusionArgs) -> Result<Stage2Report, String> {
             }
         }
         if step - last_ckpt >= a.ckpt_every || step >= stop {
-            let state = TrainingState {
-                step,
-                rng_state: rng.state(),
-                optimizer: opt.clone(),
-                ema: None,
-                extra: serde_json::json!({"total_steps": a.steps}),
-            };
-            let cfgm = checkpoint::ModelConfig {
-                architecture: ARCHITECTURE.into(),
-                preset: a.preset.clone(),
-                hyperparameters: serde_json::json!({"config": config, "vae": vae_dir.to_string_lossy()}),
-                normalisation: Default::default(),
-            };
-            checkpoint::save_training(&ckpt, &snapshot(&params), &cfgm, &state)
-                .map_err(|e| e.to_string())?;
-            model.save(&a.out.join("model"), &a.preset, &vae_dir.to_string_lossy())?;
+            ckpt::save(&a.out, &model, &run_id, step, &rng, &opt)?;
             last_ckpt = step;
         }
     }
