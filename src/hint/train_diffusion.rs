@@ -12,7 +12,10 @@
 //! ```
 //! with the interaction terms (Eq. B-1..B-3, G-4..G-7) on the decoded joints of each
 //! person and its next partner ((i + 1) mod N), both moved into the person's frame,
-//! applied only on rows with t ≤ cut-off ([`crate::hint::interaction_losses`]).
+//! applied only on rows with t ≤ cut-off ([`crate::hint::interaction_losses`]). "The
+//! person's frame" is the frame of its ground-truth future ([`SceneRows::future_frames`]),
+//! the frame the reconstruction target and therefore the decoder's output live in, also
+//! when the history is a predicted one whose own frame has drifted.
 //!
 //! Scheduled history ([`HistorySchedule`], the VAE stage's three phases, Table B-3's
 //! equal thirds): after window k, the rows chosen for a predicted history of window k + 1
@@ -59,6 +62,10 @@ pub struct SceneRows {
     pub persons: Vec<RunPerson>,
     /// Per person `[K, D]` normalised.
     pub futures: Vec<Vec<f32>>,
+    /// Per person: world → the frame `futures` are expressed in (the ground-truth
+    /// window's canonical frame; a predicted history replaces `persons[i].transform`,
+    /// never this).
+    pub future_frames: Vec<Rigid>,
     /// The caption's condition.
     pub text: Arc<TextCondition>,
     /// Window index in the clip.
@@ -93,10 +100,17 @@ impl SceneRows {
                     f
                 })
                 .collect(),
+            future_frames: w.persons.iter().map(|p| p.transform).collect(),
             text,
             seq_index: w.start / K,
             total_frames,
         }
+    }
+
+    /// Partner j's ground-truth future frame → person i's: moves j's future (decoded
+    /// or ground truth) beside i's for the interaction losses.
+    pub fn future_relative(&self, i: usize, j: usize) -> Rigid {
+        Rigid::relative(&self.future_frames[i], &self.future_frames[j])
     }
 
     /// One condition row per person (partners moved into each person's frame, Eq. 6).
@@ -187,11 +201,7 @@ pub fn step_loss(
             rows.push(c);
             futures.extend_from_slice(&s.futures[i]);
             let j = (i + 1) % n;
-            pairs.push((
-                base + i,
-                base + j,
-                Rigid::relative(&s.persons[i].transform, &s.persons[j].transform),
-            ));
+            pairs.push((base + i, base + j, s.future_relative(i, j)));
         }
     }
     let b = rows.len();
@@ -354,3 +364,69 @@ pub fn train_loop(
 
 /// Caption → condition map with one entry per distinct caption.
 pub type TextTable = HashMap<String, Arc<TextCondition>>;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::hint::dataset::Clip;
+    use crate::hint::generate::{rest_histories, rest_pose};
+    use crate::hint::skeleton::{PersonMotion, Scene};
+    use glam::Vec3;
+
+    struct Unit(Vec<f32>, Vec<f32>);
+    impl MotionCodec for Unit {
+        fn latent_dim(&self) -> usize {
+            1
+        }
+        fn latent_std(&self) -> f32 {
+            1.0
+        }
+        fn encode(&self, _: &Ctx, _: &Var, _: &Var) -> (Var, Var) {
+            panic!("not used")
+        }
+        fn decode(&self, _: &Ctx, _: &Var, _: &Var) -> Var {
+            panic!("not used")
+        }
+        fn stats(&self) -> (&[f32], &[f32]) {
+            (&self.0, &self.1)
+        }
+    }
+
+    #[test]
+    fn interaction_pairs_stay_in_the_ground_truth_future_frames() {
+        // Two persons facing each other 1.6 m apart, one walking forward.
+        let start = rest_histories(2, 0.8);
+        let frames = 40;
+        let walk = |p: usize| -> Vec<_> {
+            (0..frames)
+                .map(|f| start[p][0].map(|v| v + Vec3::Z * (0.02 * f as f32 * p as f32)))
+                .collect()
+        };
+        let clip = Clip::new(Scene {
+            id: "pair".into(),
+            persons: vec![
+                PersonMotion::from_positions(walk(0)),
+                PersonMotion::from_positions(walk(1)),
+            ],
+            fps: 30.0,
+            captions: Vec::new(),
+        });
+        let codec = Unit(vec![0.0; D], vec![1.0; D]);
+        let text = Arc::new(TextCondition::empty(1));
+        let mut rows = SceneRows::from_window(&clip.window(K), &codec, text, frames);
+        let want = rows.future_relative(0, 1);
+        // The relative frame maps person 1's future root onto its world place seen
+        // from person 0's frame.
+        let w = clip.window(K);
+        let root1 = Vec3::from_slice(&w.persons[1].future()[..3]);
+        let world = w.persons[1].transform.inverse().apply(root1);
+        let seen = w.persons[0].transform.apply(world);
+        assert!((want.apply(root1) - seen).length() < 1e-4);
+        // A predicted history moves the persons' current frames, not the targets'.
+        rows.persons[1].transform =
+            Rigid::canonical(&rest_pose()).compose(&rows.persons[1].transform);
+        rows.persons[0].transform = rows.persons[1].transform;
+        let after = rows.future_relative(0, 1);
+        assert_eq!((after.r, after.t), (want.r, want.t));
+    }
+}
