@@ -5,12 +5,23 @@
 //! augmentation with probability ½, random person order, a random caption of the clip).
 //! AdamW (PyTorch defaults), learning rate linearly decayed to zero, global grad-norm
 //! clipping at 1. The three phases of [`HistorySchedule::thirds`] (Table B-3's equal
-//! stages) scale to `--steps`. Every `--val-every` steps the denoising and decoded
-//! reconstruction losses on fixed validation windows (ground-truth history, fixed seeds)
-//! go to `log.jsonl`. At run boundaries every `--ckpt-every` steps the model (`model/`)
-//! and the training state (`train.safetensors`: weights, AdamW moments, RNG, step) are
-//! written atomically; `--resume` continues from it bit for bit. No EMA: the short CPU
-//! runs this targets are shorter than the 0.999 EMA's horizon.
+//! stages) scale to `--steps`.
+//!
+//! Validation ([`crate::hint::train_diffusion_val`]) every `--val-every` steps, on two
+//! fixed sets of `--val-windows` scene windows with ground-truth histories: the val
+//! clips, and the same number of training windows ("train-fit", to tell under- from
+//! over-fitting). Each reports the latent denoising loss and MPJPE in metres of the full
+//! guided sampler's decoded future and of x̂₀ at a low and at the last step, beside the
+//! VAE's own baselines (computed once). Everything goes to `OUT/log.jsonl`, one JSON
+//! object per validation.
+//!
+//! At run boundaries every `--ckpt-every` steps the model (`model/`) and the training
+//! state (`train.safetensors`: weights, AdamW moments, RNG, step) are written atomically
+//! (temporary file, then rename; [`crate::hint::train_diffusion_ckpt`]); `--resume`
+//! continues from it bit for bit, and refuses a checkpoint written with another preset,
+//! condition set or `--steps`. A run never starts over an existing checkpoint without
+//! `--resume`. No EMA: the short CPU runs this targets are shorter than the 0.999 EMA's
+//! horizon. [`train`] is the library entry point of the command.
 
 use crate::hint::conditions::{ConditionSwitches, TextCondition};
 use crate::hint::dataset::{load_split, Clip, MotionSource, Split};
@@ -20,10 +31,13 @@ use crate::hint::generate::MotionCodec;
 use crate::hint::history_schedule::HistorySchedule;
 use crate::hint::text::cache::CaptionCache;
 use crate::hint::text::TextEncoder;
-use crate::hint::train_diffusion::{predicted_histories, step_loss, SceneRows, StepConfig};
+use crate::hint::train_diffusion::{
+    predicted_histories, step_loss, SceneRows, StepConfig, StepLosses,
+};
+use crate::hint::train_diffusion_ckpt::{self as ckpt, RunIdentity};
+use crate::hint::train_diffusion_val::{Baselines, ValWindows, Validation};
 use crate::hint::vae::MotionVae;
-use crate::nn::checkpoint::{self, TrainingState};
-use crate::nn::module::{adamw_step, named_params, snapshot, take_grads, Ctx};
+use crate::nn::module::{adamw_step, named_params, take_grads, Ctx};
 use crate::nn::optim::{clip_grad_norm_named, AdamW, AdamWConfig};
 use crate::nn::schedule::LrSchedule;
 use crate::tensor::SeededRng;
@@ -69,6 +83,9 @@ pub struct TrainDiffusionArgs {
     /// Validate every N steps.
     #[arg(long, default_value_t = 100)]
     pub val_every: u64,
+    /// Scene windows per validation set (the val clips, and as many training windows).
+    #[arg(long, default_value_t = 16)]
+    pub val_windows: usize,
     /// Checkpoint at the first run boundary after every N steps.
     #[arg(long, default_value_t = 200)]
     pub ckpt_every: u64,
@@ -85,6 +102,9 @@ pub struct TrainDiffusionArgs {
     #[arg(long)]
     pub text_encoder: Option<PathBuf>,
 }
+
+/// Seed of the validation passes' draws (the train-fit set uses the next one).
+const VAL_SEED: u64 = 777;
 
 /// Encodes captions once (through the on-disk cache) and keeps them.
 pub struct TextTable {
@@ -214,16 +234,115 @@ fn draw_run(
         .collect())
 }
 
-/// Runs `hint train diffusion`.
+/// What a `hint train diffusion` call did (for the caller and the tests).
+#[derive(Clone, Debug)]
+pub struct Stage2Report {
+    /// Steps completed, counting those of a resumed checkpoint.
+    pub steps: u64,
+    /// The losses of every step this call ran, in order.
+    pub losses: Vec<StepLosses>,
+    /// The last validation on the validation clips (NaN before the first).
+    pub val: Validation,
+    /// The last validation on the fixed training windows (train-fit).
+    pub fit: Validation,
+    /// The VAE baselines on the validation windows.
+    pub vae_val: Baselines,
+    /// The VAE baselines on the train-fit windows.
+    pub vae_fit: Baselines,
+}
+
+/// Runs `hint train diffusion` and prints its summary.
 pub fn run(a: TrainDiffusionArgs) -> Result<(), String> {
-    let vae = load_vae(&a.vae)?;
-    let vae_dir =
-        std::fs::canonicalize(&a.vae).map_err(|e| format!("--vae {}: {e}", a.vae.display()))?;
-    let mut config = DenoiserConfig::preset(&a.preset, vae.config.latent_dim)?;
-    config.switches = ConditionSwitches::without(&a.without)?;
+    let r = train(&a)?;
+    let model = a.out.join("model");
+    let saved = if model.is_dir() {
+        format!("model in {}", model.display())
+    } else {
+        "no model saved".to_string()
+    };
+    println!(
+        "trained {} steps; val denoising loss {:.4}; MPJPE val / train-fit: sampled {:.4} / {:.4} m, \
+         x̂₀ at a low step {:.4} / {:.4} m, at the last step {:.4} / {:.4} m (VAE floor {:.4} / \
+         {:.4} m, Dec(0) {:.4} / {:.4} m); {saved}",
+        r.steps,
+        r.val.denoise,
+        r.val.sampled_mpjpe,
+        r.fit.sampled_mpjpe,
+        r.val.x0_mpjpe,
+        r.fit.x0_mpjpe,
+        r.val.x0_last_mpjpe,
+        r.fit.x0_last_mpjpe,
+        r.vae_val.floor,
+        r.vae_fit.floor,
+        r.vae_val.zero,
+        r.vae_fit.zero,
+    );
+    Ok(())
+}
+
+/// Checks the numeric arguments.
+fn check_args(a: &TrainDiffusionArgs) -> Result<(), String> {
     if a.batch == 0 || a.run_len == 0 || a.steps == 0 {
         return Err("--batch, --run-len and --steps must be positive".into());
     }
+    if a.val_every == 0 || a.ckpt_every == 0 || a.val_windows == 0 {
+        return Err("--val-every, --ckpt-every and --val-windows must be positive".into());
+    }
+    if !(a.lr.is_finite() && a.lr > 0.0) {
+        return Err(format!("--lr {}: must be a positive number", a.lr));
+    }
+    // Checkpoints sit at run boundaries (a run's later windows depend on the
+    // predicted histories of its earlier ones), so a stop elsewhere could not resume.
+    if a.stop_at.is_some_and(|s| s % a.run_len as u64 != 0) {
+        return Err(format!(
+            "--stop-at must be a multiple of --run-len {} (checkpoints sit at run boundaries)",
+            a.run_len
+        ));
+    }
+    Ok(())
+}
+
+/// Trains (or continues) Stage II as `hint train diffusion` does: the library entry
+/// point of the command (module docs).
+pub fn train(a: &TrainDiffusionArgs) -> Result<Stage2Report, String> {
+    check_args(a)?;
+    let mut config = DenoiserConfig::preset(&a.preset, 0)?;
+    config.switches = ConditionSwitches::without(&a.without)?;
+    let vae = load_vae(&a.vae).map_err(|e| format!("--vae {}: {e}", a.vae.display()))?;
+    config.latent_dim = vae.config.latent_dim;
+    let vae_dir =
+        std::fs::canonicalize(&a.vae).map_err(|e| format!("--vae {}: {e}", a.vae.display()))?;
+    let ckpt_file = a.out.join(ckpt::TRAIN_FILE);
+    if a.resume && !ckpt_file.is_file() {
+        return Err(format!(
+            "--resume: no checkpoint {} to continue (drop --resume to start a new run)",
+            ckpt_file.display()
+        ));
+    }
+    if !a.resume && ckpt_file.exists() {
+        return Err(format!(
+            "{} holds an earlier run's checkpoint: pass --resume to continue it, or choose \
+             another --out",
+            ckpt_file.display()
+        ));
+    }
+    let model = Denoiser::new(config, a.seed);
+    let params = named_params(&model, "");
+    let run_id = RunIdentity {
+        preset: &a.preset,
+        config,
+        total_steps: a.steps,
+        vae_dir: &vae_dir,
+    };
+    let (mut opt, mut rng, mut step) = if a.resume {
+        ckpt::resume(&ckpt_file, &params, &run_id)?
+    } else {
+        (
+            AdamW::new(AdamWConfig::default()),
+            SeededRng::new(a.seed ^ 0xd1ff_5eed),
+            0,
+        )
+    };
     let train = load_clips(&a.data, Split::Train)?;
     let val = load_clips(&a.data, Split::Val)?;
     if train.is_empty() {
@@ -232,52 +351,28 @@ pub fn run(a: TrainDiffusionArgs) -> Result<(), String> {
     let mut texts = TextTable::open(a.text_encoder.as_deref())?;
     std::fs::create_dir_all(&a.out)
         .map_err(|e| format!("{}: cannot create: {e}", a.out.display()))?;
-    let ckpt = a.out.join("train.safetensors");
-    let model = Denoiser::new(config, a.seed);
-    let params = named_params(&model, "");
-    let (mut opt, mut rng, mut step) = if a.resume && ckpt.is_file() {
-        let ck = checkpoint::load_into(&ckpt, &params).map_err(|e| e.to_string())?;
-        let tr = ck
-            .training
-            .ok_or_else(|| format!("{}: not a training checkpoint", ckpt.display()))?;
-        (tr.optimizer, SeededRng::from_state(tr.rng_state), tr.step)
-    } else {
-        (
-            AdamW::new(AdamWConfig::default()),
-            SeededRng::new(a.seed ^ 0xd1ff_5eed),
-            0,
-        )
-    };
-    // Fixed validation windows (ground-truth histories), drawn from their own seed.
-    let mut vrng = SeededRng::new(12345);
+    let mut log = ckpt::open_log(&a.out.join("log.jsonl"), a.resume.then_some(step))?;
+    let mp = config.max_partners;
     let val_src = if val.is_empty() { &train } else { &val };
-    let val_runs: Vec<SceneRows> = (0..16)
-        .map(|_| draw_run(val_src, 1, &mut vrng, &vae, &mut texts).map(|mut r| r.remove(0)))
-        .collect::<Result<_, _>>()?;
+    let val_set = ValWindows::from_clips(val_src, a.val_windows, &vae, mp, |c| texts.get(c))?;
+    let fit_set = ValWindows::from_clips(&train, a.val_windows, &vae, mp, |c| texts.get(c))?;
+    let (vae_val, vae_fit) = (val_set.baselines(&vae), fit_set.baselines(&vae));
     let mut cfg = StepConfig::paper(config.diffusion_steps);
     cfg.weights.penetration = a.penetration;
     let diffusion = Diffusion::cosine(config.diffusion_steps);
+    let low_t = config.diffusion_steps / 5;
+    let validate = |model: &Denoiser| {
+        (
+            val_set.validate(model, &vae, &diffusion, &cfg, low_t, VAL_SEED),
+            fit_set.validate(model, &vae, &diffusion, &cfg, low_t, VAL_SEED + 1),
+        )
+    };
     let schedule = HistorySchedule::thirds(a.steps);
     let lr = LrSchedule::LinearToZero {
         lr: a.lr,
         total_steps: a.steps,
     };
     let stop = a.stop_at.unwrap_or(a.steps).min(a.steps);
-    let bar = indicatif::ProgressBar::new(a.steps);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{elapsed_precise} [{bar:30}] {pos}/{len} {per_sec} ETA {eta} {msg}",
-        )
-        .map_err(|e| e.to_string())?,
-    );
-    bar.set_position(step);
-    let mut log = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(a.out.join("log.jsonl"))
-        .map_err(|e| format!("{}: cannot open log: {e}", a.out.display()))?;
-    let mut last_ckpt = step;
-    let mut val_loss = f32::NAN;
     println!(
         "denoiser {} ({} parameters), {} train / {} val clips, VAE {}",
         a.preset,
@@ -286,6 +381,33 @@ pub fn run(a: TrainDiffusionArgs) -> Result<(), String> {
         val.len(),
         vae_dir.display()
     );
+    println!(
+        "validation: {} val rows, {} train-fit rows, x̂₀ at t = {low_t} and {}; VAE MPJPE \
+         val / train-fit: floor Dec(μ) {:.4} / {:.4} m, Dec(0) {:.4} / {:.4} m",
+        val_set.rows(),
+        fit_set.rows(),
+        config.diffusion_steps - 1,
+        vae_val.floor,
+        vae_fit.floor,
+        vae_val.zero,
+        vae_fit.zero
+    );
+    let bar = indicatif::ProgressBar::new(a.steps);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{elapsed_precise} [{bar:30}] {pos}/{len} {per_sec} ETA {eta} {msg}",
+        )
+        .map_err(|e| e.to_string())?,
+    );
+    bar.set_position(step);
+    let (mut v, mut f) = if step >= stop {
+        // Nothing left to train: report the checkpoint as it is.
+        validate(&model)
+    } else {
+        (Validation::nan(), Validation::nan())
+    };
+    let mut losses = Vec::new();
+    let mut last_ckpt = step;
     while step < stop {
         let mut batch: Vec<Vec<SceneRows>> = (0..a.batch)
             .map(|_| draw_run(&train, a.run_len, &mut rng, &vae, &mut texts))
@@ -299,6 +421,7 @@ pub fn run(a: TrainDiffusionArgs) -> Result<(), String> {
             let gnorm = clip_grad_norm_named(&mut g, 1.0);
             adamw_step(&mut opt, lr.lr(step), &params, &g);
             step += 1;
+            losses.push(nums);
             if k + 1 < a.run_len {
                 let use_pred = schedule.draw(step, scenes.len(), &mut rng);
                 let mut next: Vec<SceneRows> = batch.iter().map(|r| r[k + 1].clone()).collect();
@@ -310,33 +433,34 @@ pub fn run(a: TrainDiffusionArgs) -> Result<(), String> {
                 }
             }
             if step % a.val_every == 0 || step == stop {
-                let mut vr = SeededRng::new(777);
-                let mut vcfg = cfg;
-                vcfg.text_drop = 0.0;
-                let (_, v) = step_loss(
-                    &model,
-                    &vae,
-                    &diffusion,
-                    &val_runs,
-                    &vcfg,
-                    &Ctx::eval(),
-                    &mut vr,
-                );
-                val_loss = v.denoise;
-                let line = serde_json::json!({"step": step, "loss": nums.total, "denoise": nums.denoise,
-                    "rec": nums.rec, "interaction": nums.interaction, "val_denoise": v.denoise,
-                    "val_rec": v.rec, "lr": lr.lr(step - 1), "p_pred": schedule.predicted_probability(step)});
+                (v, f) = validate(&model);
+                let line = serde_json::json!({"step": step, "loss": nums.total,
+                    "denoise": nums.denoise, "rec": nums.rec, "interaction": nums.interaction,
+                    "grad_norm": gnorm, "lr": lr.lr(step - 1),
+                    "p_pred": schedule.predicted_probability(step),
+                    "val_denoise": v.denoise, "val_rec": v.rec, "val_mpjpe": v.sampled_mpjpe,
+                    "val_x0_mpjpe": v.x0_mpjpe, "val_x0_last_mpjpe": v.x0_last_mpjpe,
+                    "fit_denoise": f.denoise, "fit_mpjpe": f.sampled_mpjpe,
+                    "fit_x0_mpjpe": f.x0_mpjpe, "fit_x0_last_mpjpe": f.x0_last_mpjpe,
+                    "vae_val_mpjpe": vae_val.floor, "vae_fit_mpjpe": vae_fit.floor,
+                    "vae_zero_val_mpjpe": vae_val.zero, "vae_zero_fit_mpjpe": vae_fit.zero,
+                    "x0_t": low_t});
                 writeln!(log, "{line}").map_err(|e| format!("log.jsonl: {e}"))?;
             }
             bar.set_message(format!(
-                "loss {:.4} (x0 {:.4} rec {:.4} ia {:.2e}) |g| {:.2} p_pred {:.2} val {:.4}",
+                "loss {:.4} (x0 {:.4} rec {:.4} ia {:.2e}) |g| {gnorm:.2} p_pred {:.2} | val x0 \
+                 {:.4} | MPJPE val/fit m: sampled {:.3}/{:.3} guess {:.3}/{:.3} floor {:.3}",
                 nums.total,
                 nums.denoise,
                 nums.rec,
                 nums.interaction,
-                gnorm,
                 schedule.predicted_probability(step),
-                val_loss
+                v.denoise,
+                v.sampled_mpjpe,
+                f.sampled_mpjpe,
+                v.x0_last_mpjpe,
+                f.x0_last_mpjpe,
+                vae_val.floor,
             ));
             bar.set_position(step);
             if step >= stop {
@@ -344,29 +468,17 @@ pub fn run(a: TrainDiffusionArgs) -> Result<(), String> {
             }
         }
         if step - last_ckpt >= a.ckpt_every || step >= stop {
-            let state = TrainingState {
-                step,
-                rng_state: rng.state(),
-                optimizer: opt.clone(),
-                ema: None,
-                extra: serde_json::json!({"total_steps": a.steps}),
-            };
-            let cfgm = crate::nn::checkpoint::ModelConfig {
-                architecture: crate::hint::denoiser::ARCHITECTURE.into(),
-                preset: a.preset.clone(),
-                hyperparameters: serde_json::json!({"config": config, "vae": vae_dir.to_string_lossy()}),
-                normalisation: Default::default(),
-            };
-            checkpoint::save_training(&ckpt, &snapshot(&params), &cfgm, &state)
-                .map_err(|e| e.to_string())?;
-            model.save(&a.out.join("model"), &a.preset, &vae_dir.to_string_lossy())?;
+            ckpt::save(&a.out, &model, &run_id, step, &rng, &opt)?;
             last_ckpt = step;
         }
     }
     bar.finish();
-    println!(
-        "trained {step} steps; val denoising loss {val_loss:.4}; model in {}",
-        a.out.join("model").display()
-    );
-    Ok(())
+    Ok(Stage2Report {
+        steps: step,
+        losses,
+        val: v,
+        fit: f,
+        vae_val,
+        vae_fit,
+    })
 }
