@@ -151,13 +151,7 @@ fn add_dataset(
         Some(s) => source.split_ids(s)?,
         None => source.all_ids()?,
     };
-    let bar = indicatif::ProgressBar::new(ids.len() as u64);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{bar:30} {pos}/{len} clips {per_sec} eta {eta} {msg}",
-        )
-        .map_err(|e| e.to_string())?,
-    );
+    let bar = crate::hint::progress::bar(ids.len() as u64, 0, "clips");
     let mut rates = Vec::new();
     for id in &ids {
         bar.set_message(id.clone());

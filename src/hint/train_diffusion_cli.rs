@@ -392,14 +392,7 @@ pub fn train(a: &TrainDiffusionArgs) -> Result<Stage2Report, String> {
         vae_val.zero,
         vae_fit.zero
     );
-    let bar = indicatif::ProgressBar::new(a.steps);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{elapsed_precise} [{bar:30}] {pos}/{len} {per_sec} ETA {eta} {msg}",
-        )
-        .map_err(|e| e.to_string())?,
-    );
-    bar.set_position(step);
+    let bar = crate::hint::progress::bar(a.steps, step, "steps");
     let (mut v, mut f) = if step >= stop {
         // Nothing left to train: report the checkpoint as it is.
         validate(&model)
