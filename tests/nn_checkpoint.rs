@@ -526,3 +526,22 @@ fn no_corruption_makes_the_loader_panic() {
     // Both outcomes occur: flips inside tensor data load fine, header damage does not.
     assert!(ok > 0 && err > 0, "ok {ok} err {err}");
 }
+
+#[test]
+fn the_same_content_gives_the_same_bytes() {
+    // A training checkpoint carries several metadata keys; the writer's HashMap would
+    // order them differently from save to save.
+    let dir = scratch("same_bytes");
+    let p = params();
+    let mut files = Vec::new();
+    for k in 0..4 {
+        let path = dir.join(format!("train{k}.safetensors"));
+        checkpoint::save_training(&path, &p, &config(), &training_state(&p)).expect("save");
+        files.push(std::fs::read(&path).unwrap());
+    }
+    for f in &files[1..] {
+        assert!(f == &files[0], "two saves of one state differ");
+    }
+    let n = u64::from_le_bytes(files[0][..8].try_into().unwrap()) as usize;
+    assert_eq!(n % 8, 0, "header padded to 8 bytes");
+}

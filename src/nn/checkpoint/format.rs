@@ -15,7 +15,7 @@ use crate::nn::params::NamedTensors;
 use crate::tensor::Tensor;
 use safetensors::{Dtype, SafeTensors, View};
 use std::borrow::Cow;
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -50,16 +50,36 @@ impl View for F32View<'_> {
 }
 
 /// Serialises `tensors` and `metadata` to safetensors bytes.
+///
+/// The same content always gives the same bytes: the safetensors writer emits the
+/// metadata map in `HashMap` order, which changes from run to run, so the JSON header
+/// is rewritten with its keys sorted (and re-padded with spaces to a multiple of 8, as
+/// the format recommends). Tensor offsets count from the end of the header, so the
+/// data block is unchanged.
 pub fn to_bytes(
     path: &Path,
     tensors: &[(&str, &Tensor)],
     metadata: HashMap<String, String>,
 ) -> Result<Vec<u8>, CheckpointError> {
     let views: Vec<(&str, F32View)> = tensors.iter().map(|&(n, t)| (n, F32View(t))).collect();
-    safetensors::serialize(views, Some(metadata)).map_err(|e| CheckpointError::BadMetadata {
+    let refused = |detail: String| CheckpointError::BadMetadata {
         path: path.to_path_buf(),
-        detail: format!("the safetensors writer refused the data: {e}"),
-    })
+        detail,
+    };
+    let bytes = safetensors::serialize(views, Some(metadata))
+        .map_err(|e| refused(format!("the safetensors writer refused the data: {e}")))?;
+    let n = u64::from_le_bytes(bytes[..8].try_into().expect("8-byte length")) as usize;
+    let header: BTreeMap<String, serde_json::Value> = serde_json::from_slice(&bytes[8..8 + n])
+        .map_err(|e| refused(format!("the safetensors writer's header is not JSON: {e}")))?;
+    let mut text = serde_json::to_string(&header).expect("a JSON map serialises");
+    while !text.len().is_multiple_of(8) {
+        text.push(' ');
+    }
+    let mut out = Vec::with_capacity(8 + text.len() + bytes.len() - 8 - n);
+    out.extend_from_slice(&(text.len() as u64).to_le_bytes());
+    out.extend_from_slice(text.as_bytes());
+    out.extend_from_slice(&bytes[8 + n..]);
+    Ok(out)
 }
 
 /// The temporary file a save writes before renaming it onto `path`: same
