@@ -362,7 +362,7 @@ fn convert(
         }
         bar.inc(1);
     }
-    bar.finish();
+    crate::hint::progress::finish(bar);
     if to == "interhuman" {
         for split in [Split::Train, Split::Val, Split::Test] {
             write_split(output, split.name(), &source.split_ids(split)?)?;

@@ -188,7 +188,7 @@ pub fn run(a: GenerateArgs) -> Result<(), String> {
             end: persons[0].len(),
         });
     }
-    bar.finish();
+    crate::hint::progress::finish(bar);
     let scene = GeneratedScene {
         persons,
         fps: crate::hint::io::interhuman::FPS,

@@ -36,6 +36,13 @@ pub fn bar(total: u64, start: u64, unit: &str) -> ProgressBar {
     bar
 }
 
+/// Finishes `bar` and drops it, so that a plain-line log writes its final state now,
+/// before whatever the caller prints next.
+pub fn finish(bar: ProgressBar) {
+    bar.finish();
+    drop(bar);
+}
+
 /// A `TermLike` that turns redraws into at most one standard-error line per period; the
 /// last drawn state is written when it is dropped, so the final figures always appear.
 #[derive(Debug)]

@@ -465,7 +465,7 @@ pub fn train(a: &TrainDiffusionArgs) -> Result<Stage2Report, String> {
             last_ckpt = step;
         }
     }
-    bar.finish();
+    crate::hint::progress::finish(bar);
     Ok(Stage2Report {
         steps: step,
         losses,

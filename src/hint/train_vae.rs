@@ -377,7 +377,7 @@ pub fn train(opts: &TrainOptions, datasets: &[DataSplits]) -> Result<TrainReport
             last_ckpt = step;
         }
     }
-    bar.finish();
+    crate::hint::progress::finish(bar);
     // Save the EMA weights with the measured latent scale.
     let live = snapshot(&params);
     assign(&params, ema.shadow());
