@@ -33,6 +33,8 @@ enum Command {
     Eval(hint::hint::eval_vae::EvalCommand),
     /// Generate N-person motion from text with a trained denoiser and VAE.
     Generate(hint::hint::generate_cli::GenerateArgs),
+    /// Measure speed and peak memory (issue 8), optionally beside PyTorch (`--torch`).
+    Bench(hint::hint::bench::BenchArgs),
 }
 
 fn simd_level() -> &'static str {
@@ -81,6 +83,7 @@ fn run(cli: Cli) -> Result<(), String> {
         Command::Train(cmd) => hint::hint::train_vae::run(cmd),
         Command::Eval(cmd) => hint::hint::eval_vae::run(cmd),
         Command::Generate(args) => hint::hint::generate_cli::run(args),
+        Command::Bench(args) => hint::hint::bench::run(args),
     }
 }
 

@@ -1,5 +1,7 @@
 //! The HINT method: motion data, canonical space, text, VAE, denoiser, training, generation.
 
+pub mod bench;
+pub mod bench_items;
 pub mod canonical;
 pub mod conditions;
 pub mod data_cli;
