@@ -10,7 +10,7 @@
 
 mod common;
 
-use hint::tensor::gemm::{gemm, Transpose};
+use hint::tensor::gemm::{gemm, gemm_with, Split, Transpose};
 use hint::tensor::SeededRng;
 use std::hint::black_box;
 use std::time::Instant;
@@ -188,8 +188,68 @@ fn run() {
     }
 }
 
+/// Linear-layer shapes with few rows (`x·Wᵀ`, W `[N, K]`): the packing-free small-M
+/// kernel against matrixmultiply on the same shape, to place `Split::small_m`.
+fn small_m_table() {
+    let threads = rayon::current_num_threads();
+    println!();
+    println!("x·Wᵀ with few rows: GFLOP/s by CPU time (times {threads}), small-M kernel vs matrixmultiply+split");
+    println!("| M,K,N | small-M | matrixmultiply |");
+    println!("|---|---|---|");
+    for (m, k, n) in [
+        (1, 512, 1536),
+        (4, 512, 1536),
+        (4, 512, 6144),
+        (8, 512, 1536),
+        (20, 512, 1536),
+        (20, 1024, 512),
+        (32, 512, 1536),
+        (48, 512, 1536),
+        (64, 512, 1536),
+        (128, 512, 1536),
+    ] {
+        let mut rng = SeededRng::new(2);
+        let a = rng.normal_vec(m * k);
+        let b = rng.normal_vec(k * n);
+        let mut c = vec![0.0f32; m * n];
+        let gflop = 2.0 * (m * k * n) as f64 / 1e9;
+        let mut rate = |split: Split| {
+            let (_, cpu) = median_secs(|| {
+                gemm_with(
+                    &split,
+                    m,
+                    k,
+                    n,
+                    &a,
+                    Transpose::N,
+                    black_box(&b),
+                    Transpose::T,
+                    &mut c,
+                    false,
+                );
+                black_box(&c);
+            });
+            gflop / cpu * threads as f64
+        };
+        let small = rate(Split {
+            small_m: usize::MAX,
+            ..Split::DEFAULT
+        });
+        let mm = rate(Split {
+            small_m: 0,
+            ..Split::DEFAULT
+        });
+        println!("| {m},{k},{n} | {small:.0} | {mm:.0} |");
+    }
+}
+
 fn main() {
     // Enter the pool once: every split GEMM below runs on warm workers.
     let (_, pool) = common::pool("HINT_THREADS");
-    pool.install(run);
+    pool.install(|| {
+        if std::env::var("HINT_GEMM_SMALL_ONLY").is_err() {
+            run();
+        }
+        small_m_table();
+    });
 }

@@ -16,6 +16,7 @@
 use rayon::prelude::*;
 
 mod batched;
+mod small_m;
 pub use batched::gemm_batched;
 
 /// Whether an operand is stored as written (`N`) or transposed (`T`).
@@ -58,6 +59,9 @@ pub struct Split {
     /// first. A row band packs all of B again and a column band all of A, so
     /// cutting the longer side packs the smaller operand twice.
     pub longer_side: bool,
+    /// Up to this many rows, `A·Bᵀ` (a Linear layer's layout) skips matrixmultiply
+    /// for the packing-free kernel of `small_m.rs` (0 turns it off).
+    pub small_m: usize,
 }
 
 impl Split {
@@ -68,6 +72,7 @@ impl Split {
         bands_per_thread: 1,
         min_band: 16,
         longer_side: true,
+        small_m: 64,
     };
 
     /// Band size for cutting `len` rows (or columns) over `threads`, or `None`
@@ -127,10 +132,15 @@ pub fn gemm_with(
         }
         return;
     }
+    let threads = rayon::current_num_threads();
+    if ta == Transpose::N && tb == Transpose::T && m <= split.small_m {
+        let split_n = threads > 1 && m * n * k >= split.min_macs;
+        small_m::gemm_small_m_nt(m, k, n, a, b, c, accumulate, split_n);
+        return;
+    }
     let (rsa, csa) = operand_strides(m, k, ta);
     let (rsb, csb) = operand_strides(k, n, tb);
     let beta = if accumulate { 1.0 } else { 0.0 };
-    let threads = rayon::current_num_threads();
     let c = &mut c[..m * n];
     if threads <= 1 || m * n * k < split.min_macs {
         // SAFETY: the strides describe exactly the lengths checked above.
@@ -290,6 +300,18 @@ unsafe fn block(
     );
 }
 
+/// Whether this CPU runs the AVX2+FMA kernels (checked once, then cached by std).
+fn has_avx2_fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
 fn check_lengths(op: &str, m: usize, k: usize, n: usize, a: &[f32], b: &[f32], c: &[f32]) {
     assert!(
         a.len() >= m * k && b.len() >= k * n && c.len() >= m * n,
@@ -419,6 +441,7 @@ mod tests {
                     bands_per_thread: 4,
                     min_band: 8,
                     longer_side: false,
+                    small_m: Split::DEFAULT.small_m,
                 };
                 assert_eq!(one, run(3, fine), "{m}x{n} {ta:?}{tb:?} fine bands");
             }
