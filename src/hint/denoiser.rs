@@ -35,6 +35,9 @@ use crate::nn::timestep::TimestepEmbedder;
 use crate::tensor::{SeededRng, Tensor};
 use serde::{Deserialize, Serialize};
 
+mod cache;
+pub use cache::WindowCache;
+
 /// Largest window index the sequence-index embedding covers (larger ones are clamped).
 pub const MAX_SEQ_INDEX: usize = 1024;
 /// Largest T_N the length embedding covers (larger ones are clamped).
@@ -123,24 +126,48 @@ impl Block {
         }
     }
 
-    fn forward(&self, ctx: &Ctx, x: &Var, cond: &Var, mem: &Memories) -> Var {
-        let (y, g) = self.norm_self.forward(x, cond);
+    /// The four AdaLN modulations `[B, 3d]` (self, partner, text, FF) of condition rows.
+    fn modulations(&self, cond: &Var) -> [Var; 4] {
+        [
+            self.norm_self.modulate(cond),
+            self.norm_partner.modulate(cond),
+            self.norm_text.modulate(cond),
+            self.norm_ff.modulate(cond),
+        ]
+    }
+
+    /// The packed keys/values of the partner and text memories.
+    fn memory_kv(&self, mem: &Memories) -> (Option<Var>, Var) {
+        let p = mem
+            .partners
+            .as_ref()
+            .map(|(p, _)| self.partner_attn.memory_kv(p));
+        (p, self.text_attn.memory_kv(&mem.text))
+    }
+
+    /// The block on tokens `x` given its modulations and memory keys/values. Dropout
+    /// seeds are drawn here only, in the same order as before the split.
+    fn forward(&self, ctx: &Ctx, x: &Var, mods: &[Var; 4], kv: &BlockKv, mem: &Memories) -> Var {
+        let (y, g) = self.norm_self.apply(x, &mods[0]);
         let mut x = x.add(&g.mul(&self.self_attn.forward_self(ctx, &y, None)));
-        if let Some((p, mask)) = &mem.partners {
-            let (y, g) = self.norm_partner.forward(&x, cond);
-            let a = self.partner_attn.forward_cross(ctx, &y, p, Some(mask));
+        if let (Some((_, mask)), Some(p)) = (&mem.partners, &kv.0) {
+            let (y, g) = self.norm_partner.apply(&x, &mods[1]);
+            let a = self.partner_attn.forward_cross_kv(ctx, &y, p, Some(mask));
             x = x.add(&g.mul(&a));
         }
-        let (y, g) = self.norm_text.forward(&x, cond);
+        let (y, g) = self.norm_text.apply(&x, &mods[2]);
         let a = self
             .text_attn
-            .forward_cross(ctx, &y, &mem.text, Some(&mem.text_mask));
+            .forward_cross_kv(ctx, &y, &kv.1, Some(&mem.text_mask));
         x = x.add(&g.mul(&a));
-        let (y, g) = self.norm_ff.forward(&x, cond);
+        let (y, g) = self.norm_ff.apply(&x, &mods[3]);
         let h = self.dropout.forward(ctx, &self.linear1.forward(&y).gelu());
         x.add(&g.mul(&self.dropout.forward(ctx, &self.linear2.forward(&h))))
     }
 }
+
+/// One block's packed keys/values of the partner memory (when on) and the text memory.
+type BlockKv = (Option<Var>, Var);
 
 impl Module for Block {
     fn visit_params(&self, v: &mut ParamVisitor) {
@@ -245,13 +272,35 @@ impl Denoiser {
     /// conditions (B rows).
     pub fn forward(&self, ctx: &Ctx, x_t: &Var, t: &[usize], c: &WindowConditions) -> Var {
         let cfg = &self.config;
-        let s = cfg.switches;
         let b = c.rows();
         assert!(
             x_t.shape() == [b, cfg.latent_dim] && t.len() == b,
             "Denoiser::forward: x_t {:?} and {} timesteps for {b} condition rows (d_z {})",
             x_t.shape(),
             t.len(),
+            cfg.latent_dim
+        );
+        let cond = self.condition(t, c);
+        let mem = self.memories(c);
+        let inputs: Vec<([Var; 4], BlockKv)> = self
+            .blocks
+            .iter()
+            .map(|blk| (blk.modulations(&cond), blk.memory_kv(&mem)))
+            .collect();
+        let x = self.tokens(x_t, c);
+        let blocks = inputs.iter().map(|(m, kv)| (m.clone(), kv));
+        self.run(ctx, x, blocks, &mem)
+    }
+
+    /// The H history tokens and the latent token `[B, H+1, d]` (module docs).
+    fn tokens(&self, x_t: &Var, c: &WindowConditions) -> Var {
+        let cfg = &self.config;
+        let s = cfg.switches;
+        let b = c.rows();
+        assert!(
+            x_t.shape() == [b, cfg.latent_dim],
+            "Denoiser::forward: x_t {:?} for {b} condition rows (d_z {})",
+            x_t.shape(),
             cfg.latent_dim
         );
         let d = cfg.hidden;
@@ -272,8 +321,13 @@ impl Denoiser {
                 x.add(&row)
             };
         }
+        x
+    }
+
+    /// The AdaLN condition `[B, d]`: timestep embedding (+ position embeddings).
+    fn condition(&self, t: &[usize], c: &WindowConditions) -> Var {
         let mut cond = self.time_embed.forward(t);
-        if s.position {
+        if self.config.switches.position {
             let seq: Vec<usize> = c
                 .seq_index
                 .iter()
@@ -288,9 +342,20 @@ impl Denoiser {
                 .add(&self.seq_embed.forward(&seq))
                 .add(&self.length_embed.forward(&len));
         }
-        let mem = self.memories(c);
-        for block in &self.blocks {
-            x = block.forward(ctx, &x, &cond, &mem);
+        cond
+    }
+
+    /// The blocks and the output head on tokens `x`.
+    fn run<'k>(
+        &self,
+        ctx: &Ctx,
+        mut x: Var,
+        inputs: impl Iterator<Item = ([Var; 4], &'k BlockKv)>,
+        mem: &Memories,
+    ) -> Var {
+        let (b, d) = (x.shape()[0], self.config.hidden);
+        for (block, (mods, kv)) in self.blocks.iter().zip(inputs) {
+            x = block.forward(ctx, &x, &mods, kv, mem);
         }
         let tokens = x.shape()[1];
         let last = x.narrow(1, tokens - 1, 1).reshape(&[b, d]);

@@ -119,14 +119,16 @@ pub fn sample_latents(
     };
     let ctx = Ctx::eval();
     let x = no_grad(|| {
+        // The memories' keys/values and the AdaLN modulations of every step depend
+        // on the window only: compute them once, not at each of the S steps.
+        let cache = denoiser.window_cache(&both);
         diffusion.sample(opts.sampler, b, dz, rng, |x, t| {
             let input = if cfg {
                 Tensor::from_vec([x.data(), x.data()].concat(), &[2 * b, dz])
             } else {
                 x.clone()
             };
-            let steps = vec![t; input.shape()[0]];
-            let out = denoiser.forward(&ctx, &Var::constant(input), &steps, &both);
+            let out = denoiser.forward_cached(&ctx, &Var::constant(input), t, &both, &cache);
             let out = out.value();
             if cfg {
                 guided(&out, opts.guidance)

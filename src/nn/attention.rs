@@ -101,7 +101,6 @@ impl MultiheadAttention {
         memory: &Var,
         key_padding: Option<&[bool]>,
     ) -> Var {
-        let e = self.embed();
         self.check("query", query);
         self.check("memory", memory);
         assert_eq!(
@@ -111,11 +110,42 @@ impl MultiheadAttention {
             query.shape(),
             memory.shape()
         );
+        let kv = self.memory_kv(memory);
+        self.forward_cross_kv(ctx, query, &kv, key_padding)
+    }
+
+    /// The packed keys and values `[B, Tk, 2E]` of `memory` `[B, Tk, E]`: what
+    /// [`MultiheadAttention::forward_cross`] projects the memory into. A caller that
+    /// attends to the same memory many times (the diffusion steps of one window)
+    /// projects it once and passes the result to
+    /// [`MultiheadAttention::forward_cross_kv`].
+    pub fn memory_kv(&self, memory: &Var) -> Var {
+        let e = self.embed();
+        self.check("memory", memory);
+        self.project(memory, e, 2 * e)
+    }
+
+    /// Cross-attention of `query` `[B, Tq, E]` over pre-projected keys and values
+    /// `kv` `[B, Tk, 2E]` from [`MultiheadAttention::memory_kv`].
+    pub fn forward_cross_kv(
+        &self,
+        ctx: &Ctx,
+        query: &Var,
+        kv: &Var,
+        key_padding: Option<&[bool]>,
+    ) -> Var {
+        let e = self.embed();
+        self.check("query", query);
+        assert!(
+            kv.shape().len() == 3 && kv.shape()[0] == query.shape()[0] && kv.shape()[2] == 2 * e,
+            "MultiheadAttention: query {:?} and packed keys/values {:?} do not agree",
+            query.shape(),
+            kv.shape()
+        );
         let q = self.project(query, 0, e);
-        let kv = self.project(memory, e, 2 * e);
-        let (b, tk) = (memory.shape()[0], memory.shape()[1]);
+        let (b, tk) = (kv.shape()[0], kv.shape()[1]);
         let (masks, p, seed) = self.attention_args(ctx, b, tk, key_padding);
-        let heads = attention_q_kv(&q, &kv, self.heads, masks, p, seed);
+        let heads = attention_q_kv(&q, kv, self.heads, masks, p, seed);
         self.out_proj.forward(&heads)
     }
 

@@ -109,17 +109,34 @@ impl AdaLayerNorm {
 
     /// `(LN(x)·(1 + scale) + shift, gate)`.
     pub fn forward(&self, x: &Var, cond: &Var) -> (Var, Var) {
-        let (b, c) = (x.shape()[0], self.modulation.out_features() / 3);
+        let b = x.shape()[0];
         assert!(
             x.shape().len() == 3 && cond.shape().len() == 2 && cond.shape()[0] == b,
             "AdaLayerNorm: x {:?} and cond {:?} are not [B, T, C] and [B, D]",
             x.shape(),
             cond.shape()
         );
-        let m = self
-            .modulation
-            .forward(&cond.silu())
-            .reshape(&[b, 1, 3 * c]);
+        self.apply(x, &self.modulate(cond))
+    }
+
+    /// The modulation `Linear(SiLU(cond))` `[B, 3C]` (shift | scale | gate), which
+    /// depends on the condition only: a caller can compute it for many conditions in
+    /// one batch and hand each slice to [`AdaLayerNorm::apply`].
+    pub fn modulate(&self, cond: &Var) -> Var {
+        self.modulation.forward(&cond.silu())
+    }
+
+    /// `(LN(x)·(1 + scale) + shift, gate)` for `x` `[B, T, C]` and a modulation
+    /// `m` `[B, 3C]` from [`AdaLayerNorm::modulate`].
+    pub fn apply(&self, x: &Var, m: &Var) -> (Var, Var) {
+        let (b, c) = (x.shape()[0], self.modulation.out_features() / 3);
+        assert!(
+            x.shape().len() == 3 && m.shape() == [b, 3 * c],
+            "AdaLayerNorm: x {:?} and modulation {:?} are not [B, T, C] and [B, 3C]",
+            x.shape(),
+            m.shape()
+        );
+        let m = m.reshape(&[b, 1, 3 * c]);
         let shift = m.narrow(2, 0, c);
         let scale = m.narrow(2, c, c);
         let gate = m.narrow(2, 2 * c, c);
