@@ -89,6 +89,7 @@ fn run(cli: Cli) -> Result<(), String> {
 
 fn main() {
     let cli = Cli::parse();
+    hint::tensor::malloc::tune_for_reuse();
     let mut builder = rayon::ThreadPoolBuilder::new();
     if let Some(t) = cli.threads {
         builder = builder.num_threads(t);

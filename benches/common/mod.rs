@@ -10,6 +10,8 @@ use std::time::Instant;
 /// The rayon pool size from the environment variable `var` (default 2), and that pool.
 /// A bench enters it once at the top, so every split GEMM runs on warm workers.
 pub fn pool(var: &str) -> (usize, rayon::ThreadPool) {
+    // As the `hint` binary does: keep freed blocks for reuse (src/tensor/malloc.rs).
+    hint::tensor::malloc::tune_for_reuse();
     let threads = std::env::var(var)
         .ok()
         .and_then(|s| s.parse().ok())

@@ -12,6 +12,7 @@
 pub mod broadcast;
 pub mod gemm;
 pub mod kernels;
+pub mod malloc;
 pub mod ops;
 pub mod rng;
 pub mod shape;
