@@ -60,7 +60,8 @@ pub struct Split {
     /// cutting the longer side packs the smaller operand twice.
     pub longer_side: bool,
     /// Up to this many rows, `A·Bᵀ` (a Linear layer's layout) skips matrixmultiply
-    /// for the packing-free kernel of `small_m.rs` (0 turns it off).
+    /// for the kernel of `small_m.rs`, which does not pack B and gives the same bits
+    /// (0 turns it off).
     pub small_m: usize,
 }
 
@@ -133,7 +134,7 @@ pub fn gemm_with(
         return;
     }
     let threads = rayon::current_num_threads();
-    if ta == Transpose::N && tb == Transpose::T && m <= split.small_m {
+    if ta == Transpose::N && tb == Transpose::T && m <= split.small_m && small_m::available() {
         let split_n = threads > 1 && m * n * k >= split.min_macs;
         small_m::gemm_small_m_nt(m, k, n, a, b, c, accumulate, split_n);
         return;
