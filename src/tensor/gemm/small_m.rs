@@ -152,6 +152,9 @@ unsafe fn tile(
 /// times `N` rows of B (`K` apart); writes the first `rows` rows of the tile of C.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
+// The accumulators are indexed [group][column] inside the k loop; iterators over
+// both axes would hide that the loads are hoisted out of the inner loop.
+#[allow(clippy::needless_range_loop)]
 unsafe fn avx2_tile<const G: usize, const N: usize>(
     k: usize,
     a: *const f32,
