@@ -36,6 +36,8 @@ enum Command {
     /// Motion statistics of generated scenes and datasets: root height, bone drift,
     /// foot sliding, inter-person penetration.
     Stats(hint::hint::motion_stats_cli::StatsArgs),
+    /// Measure speed and peak memory (issue 8), optionally beside PyTorch (`--torch`).
+    Bench(hint::hint::bench::BenchArgs),
 }
 
 fn simd_level() -> &'static str {
@@ -85,11 +87,13 @@ fn run(cli: Cli) -> Result<(), String> {
         Command::Eval(cmd) => hint::hint::eval_vae::run(cmd),
         Command::Generate(args) => hint::hint::generate_cli::run(args),
         Command::Stats(args) => hint::hint::motion_stats_cli::run(args),
+        Command::Bench(args) => hint::hint::bench::run(args),
     }
 }
 
 fn main() {
     let cli = Cli::parse();
+    hint::tensor::malloc::tune_for_reuse();
     let mut builder = rayon::ThreadPoolBuilder::new();
     if let Some(t) = cli.threads {
         builder = builder.num_threads(t);
