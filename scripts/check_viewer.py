@@ -2,7 +2,8 @@
 """Screenshot a hint viewer.html in headless Chromium and assert that every person's
 colour is drawn (skeleton pixels exist). Standard library only (PNG decoded by hand).
 
-Usage: scripts/check_viewer.py OUT_DIR/viewer.html SHOT.png [persons]
+Usage: scripts/check_viewer.py OUT_DIR/viewer.html SHOT.png [persons] [frame]
+(frame: open the viewer paused at that frame, through its `#frame=N` link.)
 """
 import json, re, subprocess, sys, zlib
 
@@ -54,8 +55,9 @@ def read_png(path):
 def main():
     html, shot = sys.argv[1], sys.argv[2]
     persons = int(sys.argv[3]) if len(sys.argv) > 3 else 2
+    url = "file://" + html + ("#frame=%d" % int(sys.argv[4]) if len(sys.argv) > 4 else "")
     subprocess.run(["chromium", "--headless", "--no-sandbox", "--disable-gpu", "--window-size=800,600",
-                    "--virtual-time-budget=1500", "--screenshot=" + shot, "file://" + html],
+                    "--virtual-time-budget=1500", "--screenshot=" + shot, url],
                    check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=120)
     w, h, bpp, rows = read_png(shot)
     counts = []

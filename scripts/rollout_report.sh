@@ -45,8 +45,8 @@ for i in "${!captions[@]}"; do
 done | tee "$out/stats-steer.txt"
 
 if command -v chromium >/dev/null 2>&1 || command -v chromium-browser >/dev/null 2>&1; then
-  python3 scripts/check_viewer.py "$abs/long2/viewer.html" "$out/long2.png" 2
-  python3 scripts/check_viewer.py "$abs/long3/viewer.html" "$out/long3.png" 3
+  python3 scripts/check_viewer.py "$abs/long2/viewer.html" "$out/long2.png" 2 150
+  python3 scripts/check_viewer.py "$abs/long3/viewer.html" "$out/long3.png" 3 150
 else
   echo "chromium not found: skipping the viewer screenshots (apt install chromium)" >&2
 fi

@@ -112,6 +112,9 @@ function tick(ts) {
   }
   requestAnimationFrame(tick);
 }
+// `viewer.html#frame=N` opens paused at frame N (for screenshots and links to a moment).
+const at = /^#frame=(\d+)$/.exec(location.hash);
+if (at) { frame = Math.min(+at[1], Math.max(T - 1, 0)); playing = false; play.textContent = 'play'; scrub.value = frame; }
 draw(); requestAnimationFrame(tick);
 </script></body></html>
 "#;
