@@ -453,6 +453,30 @@ pub fn rest_histories_with_bones(n: usize, radius: f32, bones: &[f32; J]) -> Vec
         .collect()
 }
 
+/// A codec with normalisation statistics only, for unit tests of code that never encodes
+/// or decodes (conditions, metrics).
+#[cfg(test)]
+pub(crate) struct StatsOnlyCodec(pub Vec<f32>, pub Vec<f32>);
+
+#[cfg(test)]
+impl MotionCodec for StatsOnlyCodec {
+    fn latent_dim(&self) -> usize {
+        1
+    }
+    fn latent_std(&self) -> f32 {
+        1.0
+    }
+    fn encode(&self, _: &Ctx, _: &Var, _: &Var) -> (Var, Var) {
+        unreachable!("a stats-only codec does not encode")
+    }
+    fn decode(&self, _: &Ctx, _: &Var, _: &Var) -> Var {
+        unreachable!("a stats-only codec does not decode")
+    }
+    fn stats(&self) -> (&[f32], &[f32]) {
+        (&self.0, &self.1)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -373,24 +373,7 @@ mod tests {
     use crate::hint::skeleton::{PersonMotion, Scene};
     use glam::Vec3;
 
-    struct Unit(Vec<f32>, Vec<f32>);
-    impl MotionCodec for Unit {
-        fn latent_dim(&self) -> usize {
-            1
-        }
-        fn latent_std(&self) -> f32 {
-            1.0
-        }
-        fn encode(&self, _: &Ctx, _: &Var, _: &Var) -> (Var, Var) {
-            panic!("not used")
-        }
-        fn decode(&self, _: &Ctx, _: &Var, _: &Var) -> Var {
-            panic!("not used")
-        }
-        fn stats(&self) -> (&[f32], &[f32]) {
-            (&self.0, &self.1)
-        }
-    }
+    use crate::hint::generate::StatsOnlyCodec as Unit;
 
     #[test]
     fn interaction_pairs_stay_in_the_ground_truth_future_frames() {

@@ -297,25 +297,7 @@ impl ValWindows {
 mod tests {
     use super::*;
 
-    /// Identity-ish codec: stats only (mpjpe needs nothing else).
-    struct Stats(Vec<f32>, Vec<f32>);
-    impl MotionCodec for Stats {
-        fn latent_dim(&self) -> usize {
-            1
-        }
-        fn latent_std(&self) -> f32 {
-            1.0
-        }
-        fn encode(&self, _: &Ctx, _: &Var, _: &Var) -> (Var, Var) {
-            unreachable!("mpjpe does not encode")
-        }
-        fn decode(&self, _: &Ctx, _: &Var, _: &Var) -> Var {
-            unreachable!("mpjpe does not decode")
-        }
-        fn stats(&self) -> (&[f32], &[f32]) {
-            (&self.0, &self.1)
-        }
-    }
+    use crate::hint::generate::StatsOnlyCodec as Stats;
 
     #[test]
     fn mpjpe_is_the_mean_joint_distance_in_metres() {

@@ -175,6 +175,20 @@ mod tests {
     use crate::hint::skeleton::{Pose, J};
     use glam::Vec3;
 
+    /// Statistics that make normalisation a visible affine map.
+    fn test_stats() -> NormStats {
+        NormStats {
+            mean: vec![0.1; D],
+            std: vec![2.0; D],
+        }
+    }
+
+    fn normalised(stats: &NormStats, x: &[f32]) -> Vec<f32> {
+        let mut v = x.to_vec();
+        crate::hint::vae::normalize_rows(stats, &mut v);
+        v
+    }
+
     #[test]
     fn consistent_features_cost_nothing_and_a_broken_seam_costs() {
         let poses: Vec<Pose> = (0..30)
@@ -191,15 +205,8 @@ mod tests {
             })
             .collect();
         let w = person_window(&poses, &[], 2);
-        let stats = NormStats {
-            mean: vec![0.1; D],
-            std: vec![2.0; D],
-        };
-        let norm = |x: &[f32]| {
-            let mut v = x.to_vec();
-            crate::hint::vae::normalize_rows(&stats, &mut v);
-            v
-        };
+        let stats = test_stats();
+        let norm = |x: &[f32]| normalised(&stats, x);
         let h = Var::constant(Tensor::from_vec(norm(w.history()), &[1, H, D]));
         let f = Var::constant(Tensor::from_vec(norm(w.future()), &[1, K, D]));
         let c = consistency_loss(&f, &h, &stats).value().item();
@@ -226,15 +233,8 @@ mod tests {
             })
             .collect();
         let w = person_window(&poses, &[], 2);
-        let stats = NormStats {
-            mean: vec![0.1; D],
-            std: vec![2.0; D],
-        };
-        let norm = |x: &[f32]| {
-            let mut v = x.to_vec();
-            crate::hint::vae::normalize_rows(&stats, &mut v);
-            v
-        };
+        let stats = test_stats();
+        let norm = |x: &[f32]| normalised(&stats, x);
         let f = Var::constant(Tensor::from_vec(norm(w.future()), &[1, K, D]));
         let lengths = bone_lengths(&f, &stats).value();
         let expect = crate::hint::skeleton::bone_lengths(&poses[0]);
