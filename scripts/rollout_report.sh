@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Issue 7's acceptance rollouts from a trained Stage II model, in one go:
 #   1. a 300-frame two-person and a 300-frame three-person rollout from the rest pose,
-#      with and without the bone-length projection;
+#      as generated (seam blending and bone projection on), without the bone projection
+#      (--free-bones) and without the seam blending (--no-seam-blend);
 #   2. text steering: captions of the training data, three seeds each, 150 frames;
 #   3. `hint stats` on all of them beside the ground truth (salsa, interaction);
 #   4. headless-Chromium screenshots of the two long rollouts' viewers.
@@ -20,8 +21,10 @@ gen() { "$hint" generate --model "$model" "$@" >/dev/null; }
 
 gen --text "salsa dance" --frames 300 --persons 2 --seed 1 --out "$out/long2"
 gen --text "salsa dance" --frames 300 --persons 2 --seed 1 --free-bones --out "$out/long2-free"
+gen --text "salsa dance" --frames 300 --persons 2 --seed 1 --no-seam-blend --out "$out/long2-noseam"
 gen --text "A pulls B; B resists" --frames 300 --persons 3 --seed 1 --out "$out/long3"
 gen --text "A pulls B; B resists" --frames 300 --persons 3 --seed 1 --free-bones --out "$out/long3-free"
+gen --text "A pulls B; B resists" --frames 300 --persons 3 --seed 1 --no-seam-blend --out "$out/long3-noseam"
 # Segments that change over time, each with its own T_N.
 gen --text "link arms, walk" --text "high-five, walk" --text "salsa dance" --frames 96 --persons 2 --seed 2 \
     --out "$out/segments"
@@ -36,7 +39,7 @@ for i in "${!captions[@]}"; do
   done
 done
 
-"$hint" stats "$out/long2" "$out/long2-free" "$out/long3" "$out/long3-free" "$out/segments" \
+"$hint" stats "$out/long2" "$out/long2-free" "$out/long2-noseam" "$out/long3" "$out/long3-free" "$out/long3-noseam" "$out/segments" \
   --data "$data/cmu-salsa" "$data/cmu-interaction" --json "$out/stats-long.json" | tee "$out/stats-long.txt"
 for i in "${!captions[@]}"; do
   echo "== caption $i: ${captions[$i]}"

@@ -30,6 +30,12 @@
 //! corrected motion. Each rebuilt frame hangs from the decoded pelvis horizontally and
 //! keeps its decoded lowest-joint height (ground contact), so that systematically short or
 //! long decoded legs do not push the feet through the floor or lift them off it.
+//!
+//! **Seam blending** (a post-process beside the paper, on by default,
+//! [`Generator::set_seam_blend`]): before the projection, each window's first frames are
+//! moved so that the first one continues the history (its last frame plus that frame's
+//! velocity), the offset fading out over 8 frames ([`crate::hint::seam`] says why: the
+//! window seams, not the motion inside the windows, carry the rollouts' jerk).
 
 use crate::autograd::{no_grad, Var};
 use crate::hint::bone_projection::{parent_bone_lengths, project_bone_lengths};
@@ -40,6 +46,7 @@ use crate::hint::diffusion::{guided, Diffusion, Sampler};
 use crate::hint::features::{features_in_frame, D};
 use crate::hint::history_schedule::next_history;
 use crate::hint::rotations::motion_rotations_6d;
+use crate::hint::seam::blend_seam;
 use crate::hint::skeleton::{Pose, J, PARENTS, REST_DIRECTIONS};
 use crate::nn::module::Ctx;
 use crate::tensor::{SeededRng, Tensor};
@@ -199,6 +206,7 @@ pub struct Generator<'a> {
     segment: usize,
     rng: SeededRng,
     project_bones: bool,
+    seam_blend: bool,
 }
 
 impl<'a> Generator<'a> {
@@ -260,7 +268,13 @@ impl<'a> Generator<'a> {
             segment: 0,
             rng: SeededRng::new(seed),
             project_bones: true,
+            seam_blend: true,
         })
+    }
+
+    /// Turns the seam blending ([`crate::hint::seam`]) on (the default) or off.
+    pub fn set_seam_blend(&mut self, on: bool) {
+        self.seam_blend = on;
     }
 
     /// Turns the bone-length projection (module docs) on (the default) or off.
@@ -353,6 +367,9 @@ impl<'a> Generator<'a> {
             denormalize(self.codec, &mut hist);
             let mut fut = future[i * K * D..(i + 1) * K * D].to_vec();
             denormalize(self.codec, &mut fut);
+            if self.seam_blend {
+                blend_seam(&hist, &mut fut);
+            }
             if self.project_bones {
                 project_bone_lengths(&mut fut, &p.bones);
             }

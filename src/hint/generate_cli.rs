@@ -79,9 +79,15 @@ pub struct GenerateArgs {
     /// Text-encoder folder (default: HINT_TEXT_ENCODER or the cache).
     #[arg(long)]
     pub text_encoder: Option<PathBuf>,
-    /// Keep the decoded bone lengths (no projection onto the start pose's skeleton).
+    /// Keep the decoded bone lengths (no projection onto the start pose's skeleton). The
+    /// seam blend moves joints one by one and so changes bone lengths near the window
+    /// seams; add `--no-seam-blend` for the decoder's raw output.
     #[arg(long)]
     pub free_bones: bool,
+    /// Keep each window's first frames as decoded (no blending of the seam onto the
+    /// history; see `src/hint/seam.rs`).
+    #[arg(long)]
+    pub no_seam_blend: bool,
 }
 
 /// The last H + 1 frames of one person from a BVH or InterHuman npy file.
@@ -166,6 +172,7 @@ pub fn run(a: GenerateArgs) -> Result<(), String> {
         a.seed,
     )?;
     gen.set_bone_projection(!a.free_bones);
+    gen.set_seam_blend(!a.no_seam_blend);
     let mut persons: Vec<Vec<Pose>> = gen.initial_frames().to_vec();
     let mut segments = Vec::new();
     let total: usize = (0..a.text.len()).map(|i| frames_of(i).div_ceil(K)).sum();

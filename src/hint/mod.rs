@@ -22,6 +22,7 @@ pub mod motion_stats_cli;
 pub mod progress;
 pub mod retarget;
 pub mod rotations;
+pub mod seam;
 pub mod skeleton;
 pub mod text;
 pub mod train_diffusion;
