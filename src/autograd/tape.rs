@@ -22,7 +22,7 @@
 
 use std::cell::{Cell, RefCell};
 use std::collections::HashMap;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, RwLock};
 
 use crate::tensor::Tensor;
@@ -58,7 +58,9 @@ thread_local! {
 struct Inner {
     id: u64,
     shape: Vec<usize>,
-    requires_grad: bool,
+    /// Whether gradients flow to this value. Atomic only so that [`Var::freeze`] can
+    /// switch a shared leaf off through any of its handles; nothing else changes it.
+    requires_grad: AtomicBool,
     /// The tape epoch that recorded this value's node, or 0 for a leaf.
     epoch: u64,
     value: RwLock<Arc<Tensor>>,
@@ -79,7 +81,7 @@ impl std::fmt::Debug for Var {
             f,
             "Var#{}{} {:?}",
             self.0.id,
-            if self.0.requires_grad { "(grad)" } else { "" },
+            if self.requires_grad() { "(grad)" } else { "" },
             self.value()
         )
     }
@@ -124,7 +126,7 @@ pub fn clear_tape() {
 /// True when an op with these inputs must record a node: recording is on and at least one
 /// input wants a gradient. Ops test this before saving anything for their backward.
 pub fn needs_grad(inputs: &[&Var]) -> bool {
-    is_recording() && inputs.iter().any(|v| v.0.requires_grad)
+    is_recording() && inputs.iter().any(|v| v.requires_grad())
 }
 
 impl Var {
@@ -132,7 +134,7 @@ impl Var {
         Var(Arc::new(Inner {
             id: fresh_id(),
             shape: value.shape().to_vec(),
-            requires_grad,
+            requires_grad: AtomicBool::new(requires_grad),
             epoch: 0,
             value: RwLock::new(value),
         }))
@@ -181,7 +183,7 @@ impl Var {
         Var(Arc::new(Inner {
             id,
             shape,
-            requires_grad: true,
+            requires_grad: AtomicBool::new(true),
             epoch,
             value: RwLock::new(value),
         }))
@@ -213,7 +215,16 @@ impl Var {
 
     /// Whether gradients flow to this value.
     pub fn requires_grad(&self) -> bool {
-        self.0.requires_grad
+        self.0.requires_grad.load(Ordering::Relaxed)
+    }
+
+    /// Turns a leaf into a constant of the same value and id, for every handle that shares
+    /// it: ops recorded from now on compute no gradient for it (a frozen model's weights,
+    /// such as the VAE inside Stage II). Nodes recorded before keep their decision. Panics
+    /// if this `Var` is an op result, whose gradient the tape needs to reach its inputs.
+    pub fn freeze(&self) {
+        self.check_leaf("freeze");
+        self.0.requires_grad.store(false, Ordering::Relaxed);
     }
 
     /// A constant holding the same value (gradients stop here).
@@ -221,7 +232,7 @@ impl Var {
         Var(Arc::new(Inner {
             id: fresh_id(),
             shape: self.0.shape.clone(),
-            requires_grad: false,
+            requires_grad: AtomicBool::new(false),
             epoch: 0,
             value: RwLock::new(self.value()),
         }))
@@ -300,7 +311,7 @@ impl Var {
             std::mem::take(&mut t.nodes)
         });
         let mut grads: HashMap<u64, Tensor> = HashMap::new();
-        if self.0.requires_grad {
+        if self.requires_grad() {
             grads.insert(self.0.id, seed);
         }
         for node in nodes.into_iter().rev() {
@@ -413,6 +424,37 @@ mod tests {
         let z = c.mul(&c);
         assert_eq!(tape_len(), 0);
         assert!(!z.requires_grad());
+    }
+
+    #[test]
+    fn a_frozen_leaf_gets_no_gradient_but_passes_one_on() {
+        let w = Var::param(Tensor::randn(&[4, 4], 1));
+        let x = Var::param(Tensor::randn(&[3, 4], 2));
+        let shared = w.clone();
+        let want = {
+            let loss = x.matmul(&w).tanh().sum();
+            let mut g = loss.backward();
+            assert!(g.take(&w).is_some());
+            g.take(&x).expect("x gradient")
+        };
+        shared.freeze();
+        assert!(!w.requires_grad(), "every handle of the leaf is frozen");
+        let loss = x.matmul(&w).tanh().sum();
+        let mut g = loss.backward();
+        assert!(g.take(&w).is_none());
+        let got = g.take(&x).expect("x gradient");
+        assert_eq!(got.data(), want.data(), "same bits through a frozen weight");
+        // Only constants in, nothing recorded.
+        let c = Var::constant(Tensor::ones(&[3, 4]));
+        let _ = c.matmul(&w);
+        assert_eq!(tape_len(), 0);
+    }
+
+    #[test]
+    #[should_panic(expected = "not a leaf")]
+    fn freezing_an_op_result_panics() {
+        let x = Var::param(Tensor::ones(&[2]));
+        x.mul(&x).freeze();
     }
 
     #[test]

@@ -19,7 +19,7 @@ use crate::hint::train_diffusion::{step_loss, RunPerson, SceneRows, StepConfig};
 use crate::hint::vae::{LatentSpace, MotionVae, VaeConfig};
 use crate::hint::vae_loss::{vae_loss, LossWeights};
 use crate::nn::checkpoint::NormStats;
-use crate::nn::module::{adamw_step, named_params, take_grads, Ctx};
+use crate::nn::module::{adamw_step, freeze, named_params, take_grads, Ctx};
 use crate::nn::optim::{clip_grad_norm_named, AdamW, AdamWConfig};
 use crate::nn::transformer::{Activation, EncoderLayerConfig, TransformerEncoderLayer};
 use crate::tensor::gemm::{gemm, Transpose};
@@ -257,6 +257,7 @@ fn text_condition(rng: &mut SeededRng) -> Arc<TextCondition> {
 fn denoiser_train(preset: &str, reps: usize) -> Metric {
     let vcfg = VaeConfig::preset(preset, LatentSpace::Canonical).expect("preset");
     let vae = MotionVae::new(vcfg, preset, unit_stats(), 1);
+    freeze(&vae); // as `train diffusion` loads it
     let dcfg = DenoiserConfig::preset(preset, vcfg.latent_dim).expect("preset");
     let model = Denoiser::new(dcfg, 2);
     let diffusion = Diffusion::cosine(dcfg.diffusion_steps);

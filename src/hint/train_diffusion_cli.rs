@@ -37,7 +37,7 @@ use crate::hint::train_diffusion::{
 use crate::hint::train_diffusion_ckpt::{self as ckpt, RunIdentity};
 use crate::hint::train_diffusion_val::{Baselines, ValWindows, Validation};
 use crate::hint::vae::MotionVae;
-use crate::nn::module::{adamw_step, named_params, take_grads, Ctx};
+use crate::nn::module::{adamw_step, freeze, named_params, take_grads, Ctx};
 use crate::nn::optim::{clip_grad_norm_named, AdamW, AdamWConfig};
 use crate::nn::schedule::LrSchedule;
 use crate::tensor::SeededRng;
@@ -175,9 +175,11 @@ impl MotionCodec for MotionVae {
     }
 }
 
-/// Loads a CLS motion VAE (one person per window) for Stage II.
+/// Loads a CLS motion VAE (one person per window) for Stage II and generation, frozen
+/// ([`freeze`]): Stage II differentiates through its decoder but never updates it.
 pub fn load_vae(dir: &Path) -> Result<MotionVae, String> {
     let vae = MotionVae::load(dir)?;
+    freeze(&vae);
     if vae.config.feature_dim != crate::hint::features::D {
         return Err(format!(
             "{}: a {}-wide (joint-space) VAE; HINT's diffusion needs the canonical (CLS) one",

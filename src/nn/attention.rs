@@ -75,7 +75,13 @@ impl MultiheadAttention {
     }
 
     /// `x·Wᵀ + b` with rows `start..start+len` of the packed weight and bias.
+    /// The whole range (self-attention's q, k, v) uses the packed weight as it is: a
+    /// narrow would copy all 3E×E weights (and, in training, scatter their gradient back)
+    /// for nothing.
     fn project(&self, x: &Var, start: usize, len: usize) -> Var {
+        if start == 0 && len == self.in_proj_weight.shape()[0] {
+            return x.linear(&self.in_proj_weight, Some(&self.in_proj_bias));
+        }
         let w = self.in_proj_weight.narrow(0, start, len);
         let b = self.in_proj_bias.narrow(0, start, len);
         x.linear(&w, Some(&b))

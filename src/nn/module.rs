@@ -118,6 +118,17 @@ pub fn shapes(params: &[(String, Var)]) -> Vec<(String, Vec<usize>)> {
         .collect()
 }
 
+/// Freezes every parameter of `module` ([`Var::freeze`]): the weights keep their values
+/// and ids, but ops no longer compute their gradients, while gradients still flow
+/// *through* the model to whatever feeds it. Stage II uses it for the frozen VAE, whose
+/// decoder sits in the loss (Eq. 10) but is never updated; without it every step would
+/// spend time on VAE weight gradients that the optimiser throws away.
+pub fn freeze(module: &dyn Module) {
+    for (_, p) in named_params(module, "") {
+        p.freeze();
+    }
+}
+
 /// Moves the gradients of `params` out of `grads` into a map by parameter name;
 /// parameters that did not influence the loss get no entry.
 pub fn take_grads(params: &[(String, Var)], grads: &mut Gradients) -> NamedTensors {
