@@ -357,6 +357,23 @@ pub fn gemm_naive(
     }
 }
 
+/// Helpers shared by the GEMM test modules (here, `batched.rs`, `small_m.rs`).
+#[cfg(test)]
+pub(crate) mod test_util {
+    /// A pool of exactly `threads` workers, for thread-count identity tests.
+    pub fn pool(threads: usize) -> rayon::ThreadPool {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+    }
+
+    /// The bit patterns of `v`, for exact comparisons that also catch -0.0 and NaN payloads.
+    pub fn bits(v: &[f32]) -> Vec<u32> {
+        v.iter().map(|x| x.to_bits()).collect()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -380,16 +397,7 @@ mod tests {
         }
     }
 
-    fn pool(threads: usize) -> rayon::ThreadPool {
-        rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .unwrap()
-    }
-
-    fn bits(v: &[f32]) -> Vec<u32> {
-        v.iter().map(|x| x.to_bits()).collect()
-    }
+    use crate::tensor::gemm::test_util::{bits, pool};
 
     #[test]
     fn fast_matches_naive_on_odd_shapes() {

@@ -88,16 +88,7 @@ mod tests {
     use crate::tensor::gemm::gemm_naive;
     use crate::tensor::SeededRng;
 
-    fn pool(threads: usize) -> rayon::ThreadPool {
-        rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .unwrap()
-    }
-
-    fn bits(v: &[f32]) -> Vec<u32> {
-        v.iter().map(|x| x.to_bits()).collect()
-    }
+    use crate::tensor::gemm::test_util::{bits, pool};
 
     #[test]
     fn batched_matches_naive_and_is_bitwise_identical_across_thread_counts() {

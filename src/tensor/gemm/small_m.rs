@@ -204,16 +204,7 @@ mod tests {
     use crate::tensor::gemm::{gemm_naive, gemm_with, Split, Transpose};
     use crate::tensor::SeededRng;
 
-    fn pool(threads: usize) -> rayon::ThreadPool {
-        rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .unwrap()
-    }
-
-    fn bits(v: &[f32]) -> Vec<u32> {
-        v.iter().map(|x| x.to_bits()).collect()
-    }
+    use crate::tensor::gemm::test_util::{bits, pool};
 
     #[test]
     fn matches_naive_on_every_edge_tile() {
