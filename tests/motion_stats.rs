@@ -452,3 +452,32 @@ fn a_steady_walk_gives_its_root_speed() {
     let still = person(&vec![placed(0.0, Vec3::ZERO); 10]);
     assert_eq!(still.root_speed_mean, Some(0.0));
 }
+
+#[test]
+fn jerk_is_split_at_the_window_seams() {
+    // Standing still, with a 5 cm jump at every seam (frames 4, 20, 36 start windows):
+    // every stencil inside a window sees no motion, every stencil across a seam sees it.
+    let (h, k) = (4, 16);
+    let poses: Vec<Pose> = (0..h + 3 * k)
+        .map(|t| {
+            let jumps = if t < h { 0 } else { 1 + (t - h) / k };
+            placed(0.0, Vec3::new(0.05 * jumps as f32, 0.0, 0.0))
+        })
+        .collect();
+    let mut acc = hint::hint::motion_stats::StatsAccumulator::default();
+    acc.add_seams(&poses, FPS, h, k);
+    let r = acc.report();
+    // Inside the windows only rounding noise remains (the seam figure is ~10⁷ times larger).
+    assert!(
+        r.jerk_within_mean.unwrap() < 1e-2,
+        "{:?}",
+        r.jerk_within_mean
+    );
+    // A unit step seen by the stencil at each of its 3 offsets gives |Δ³| = 1, 2, 1 (× 5 cm).
+    let want = 0.05 * (1.0 + 2.0 + 1.0) / 3.0 * FPS.powi(3);
+    assert!(
+        close(r.jerk_seam_mean.unwrap(), want, 1e-2 * want),
+        "{:?}",
+        r.jerk_seam_mean
+    );
+}

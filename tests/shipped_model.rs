@@ -74,6 +74,11 @@ fn the_shipped_model_generates_plausible_reproducible_scenes() {
     }
     let scene = read_generated(&a).unwrap();
     assert_eq!(scene.persons.len(), 2);
+    assert_eq!(
+        scene.windows,
+        Some((4, 16)),
+        "scene.json records the window layout"
+    );
     let r = scene_stats(&scene.persons, scene.fps);
     assert!(r.frames >= 2 * 64, "{} frames", r.frames);
     let h = r.root_height_mean.unwrap();

@@ -4,7 +4,7 @@
 //! ([`crate::hint::viewer`]). Every file is written to a temporary name and renamed.
 //!
 //! Output folder layout: `person1.npy`, `person2.npy`, …, `person1.bvh`, …, `viewer.html`,
-//! `scene.json` (frame rate, per-segment captions and frame ranges).
+//! `scene.json` (frame rate, the window layout, per-segment captions and frame ranges).
 
 use crate::hint::io::bvh_write::write_smpl_bvh;
 use crate::hint::io::interhuman::write_person;
@@ -55,12 +55,19 @@ pub fn write_scene(dir: &Path, scene: &GeneratedScene) -> Result<Vec<PathBuf>, S
         fps: f32,
         persons: usize,
         frames: usize,
+        /// The start pose's frames before the first generated window (H).
+        history_frames: usize,
+        /// Frames per generated window (K): window seams fall at
+        /// `history_frames + m · window_frames`.
+        window_frames: usize,
         segments: &'a [Segment],
     }
     let meta = Meta {
         fps: scene.fps,
         persons: scene.persons.len(),
         frames: scene.persons.first().map_or(0, Vec::len),
+        history_frames: crate::hint::canonical::H,
+        window_frames: crate::hint::canonical::K,
         segments: &scene.segments,
     };
     let json = serde_json::to_string_pretty(&meta).map_err(|e| format!("scene.json: {e}"))?;

@@ -46,7 +46,10 @@
 //!   minimum and mean closest distance, the mean and max depth, and the share of
 //!   frames deeper than [`DEEP_OVERLAP`] (2 cm).
 //! - **Jitter**: the mean joint jerk magnitude `‖p(t+3) − 3p(t+2) + 3p(t+1) − p(t)‖·fps³`
-//!   (m/s³); high-frequency noise dominates it.
+//!   (m/s³); high-frequency noise dominates it. For generated scenes whose `scene.json`
+//!   records the window layout, it is also split into the stencils that cross a window
+//!   seam and those inside one window: a rollout whose windows do not continue each other
+//!   shows it in the first.
 
 // Joint indices are the natural loop variables here.
 #![allow(clippy::needless_range_loop)]
@@ -163,6 +166,9 @@ pub struct StatsAccumulator {
     clear_sum: f64,
     jerk_sum: f64,
     jerk_n: usize,
+    // [across a seam, inside a window]: sums and counts.
+    seam_jerk_sum: [f64; 2],
+    seam_jerk_n: [usize; 2],
     pairs: usize,
     pair_frames: usize,
     closest_min: f32,
@@ -192,6 +198,8 @@ impl Default for StatsAccumulator {
             clear_sum: 0.0,
             jerk_sum: 0.0,
             jerk_n: 0,
+            seam_jerk_sum: [0.0; 2],
+            seam_jerk_n: [0; 2],
             pairs: 0,
             pair_frames: 0,
             closest_min: f32::INFINITY,
@@ -257,6 +265,32 @@ impl StatsAccumulator {
         }
     }
 
+    /// Splits one generated person's jerk by window seams: `history` start frames, then
+    /// windows of `window` frames, so seams lie between frames `b − 1` and `b` for
+    /// `b = history + m · window`. A jerk stencil over frames `t..t + 3` crosses a seam
+    /// when `b − 3 ≤ t ≤ b − 1` for some seam `b`.
+    pub fn add_seams(&mut self, poses: &[Pose], fps: f32, history: usize, window: usize) {
+        assert!(window > 0, "add_seams: window length 0");
+        let fps3 = (fps as f64).powi(3);
+        for (t, w) in poses.windows(4).enumerate() {
+            // The first seam b ≥ t + 1; the stencil crosses it when b ≤ t + 3.
+            let crosses = if t + 3 < history {
+                false
+            } else if t < history {
+                true
+            } else {
+                let next = history + (t + 1 - history).div_ceil(window) * window;
+                next <= t + 3
+            };
+            let slot = if crosses { 0 } else { 1 };
+            for j in 0..J {
+                let jerk = w[3][j] - 3.0 * w[2][j] + 3.0 * w[1][j] - w[0][j];
+                self.seam_jerk_sum[slot] += jerk.length() as f64 * fps3;
+                self.seam_jerk_n[slot] += 1;
+            }
+        }
+    }
+
     /// Adds one pair of persons (equal frame counts; extra frames of the longer are ignored).
     pub fn add_pair(&mut self, a: &[Pose], b: &[Pose]) {
         self.pairs += 1;
@@ -317,6 +351,8 @@ impl StatsAccumulator {
             floor_penetration_max: (self.frames > 0).then_some(self.pen_max),
             floor_clearance_mean: div(self.clear_sum, self.frames),
             jerk_mean: div(self.jerk_sum, self.jerk_n),
+            jerk_seam_mean: div(self.seam_jerk_sum[0], self.seam_jerk_n[0]),
+            jerk_within_mean: div(self.seam_jerk_sum[1], self.seam_jerk_n[1]),
             pairs: self.pairs,
             pair_frames: self.pair_frames,
             closest_min: fin(self.closest_min),
@@ -373,6 +409,11 @@ pub struct StatsReport {
     pub floor_clearance_mean: Option<f32>,
     /// Mean joint jerk magnitude, m/s³.
     pub jerk_mean: Option<f32>,
+    /// Generated scenes only ([`StatsAccumulator::add_seams`]): mean jerk of the
+    /// stencils that cross a window seam, m/s³.
+    pub jerk_seam_mean: Option<f32>,
+    /// Generated scenes only: mean jerk of the stencils inside one window, m/s³.
+    pub jerk_within_mean: Option<f32>,
     /// Person pairs measured.
     pub pairs: usize,
     /// Pair-frames measured.
@@ -463,6 +504,13 @@ pub fn table_rows(reports: &[&StatsReport]) -> Vec<(String, Vec<String>)> {
             opt(r.floor_clearance_mean, 100.0, 2)
         }),
         ("jerk mean (m/s^3)", |r| opt(r.jerk_mean, 1.0, 1)),
+        ("jerk across / inside window seams", |r| {
+            format!(
+                "{} / {}",
+                opt(r.jerk_seam_mean, 1.0, 0),
+                opt(r.jerk_within_mean, 1.0, 0)
+            )
+        }),
         ("person pairs / pair frames", |r| {
             format!("{} / {}", r.pairs, r.pair_frames)
         }),

@@ -45,6 +45,9 @@ pub struct GeneratedFolder {
     pub persons: Vec<Vec<Pose>>,
     /// Frame rate from `scene.json`.
     pub fps: f32,
+    /// `(history_frames, window_frames)` from `scene.json` when it records them: where
+    /// the window seams fall.
+    pub windows: Option<(usize, usize)>,
 }
 
 /// Reads `person*.npy` (as many as `scene.json` lists) and the frame rate of a
@@ -88,7 +91,16 @@ pub fn read_generated(dir: &Path) -> Result<GeneratedFolder, String> {
             persons[p].len()
         ));
     }
-    Ok(GeneratedFolder { persons, fps })
+    let count = |key: &str| meta.get(key).and_then(|v| v.as_u64()).map(|v| v as usize);
+    let windows = match (count("history_frames"), count("window_frames")) {
+        (Some(h), Some(k)) if k > 0 => Some((h, k)),
+        _ => None,
+    };
+    Ok(GeneratedFolder {
+        persons,
+        fps,
+        windows,
+    })
 }
 
 /// The joint positions of an InterHuman-layout `[T, W]` file (columns 0..66, Z-up) in
@@ -179,6 +191,11 @@ pub fn run(a: StatsArgs) -> Result<(), String> {
         let g = read_generated(dir)?;
         let mut acc = StatsAccumulator::default();
         acc.add_scene(&g.persons, g.fps, 0.0);
+        if let Some((h, k)) = g.windows {
+            for p in &g.persons {
+                acc.add_seams(p, g.fps, h, k);
+            }
+        }
         println!(
             "{}: {} persons × {} frames at {} fps",
             dir.display(),
