@@ -39,6 +39,12 @@ pub struct BenchArgs {
     /// The PyTorch script for --torch.
     #[arg(long, default_value = "benches/torch/bench.py")]
     pub torch_script: PathBuf,
+    /// Run every item this many times, hint and PyTorch interleaved item by item, and
+    /// report the median of each figure (peak memory: the largest). Two-thread timings on
+    /// a small shared machine vary by up to ±30 % from one process to the next, so a
+    /// ratio wants several runs.
+    #[arg(long, default_value_t = 1)]
+    pub runs: usize,
     /// Internal: run one item in this process and print its result line.
     #[arg(long, hide = true)]
     pub item: Option<String>,
@@ -82,6 +88,9 @@ pub fn run(args: BenchArgs) -> Result<(), String> {
             ITEMS.join(", ")
         ));
     }
+    if args.runs == 0 {
+        return Err("--runs 0: at least one run is needed".into());
+    }
     let threads = rayon::current_num_threads();
     let exe = std::env::current_exe().map_err(|e| format!("cannot find this binary: {e}"))?;
     println!(
@@ -92,23 +101,33 @@ pub fn run(args: BenchArgs) -> Result<(), String> {
             ""
         }
     );
-    let mut ours = Vec::new();
-    for item in &items {
-        eprintln!("  running {item} ...");
-        ours.push(run_child(&exe, threads, item, args.quick));
+    if args.runs > 1 {
+        println!(
+            "{} runs, hint and PyTorch interleaved item by item; medians reported",
+            args.runs
+        );
     }
-    let torch = if args.torch {
-        eprintln!("  running the PyTorch counterpart ...");
-        match run_torch(&args, threads, &items) {
-            Ok(t) => Some(t),
-            Err(e) => {
-                println!("PyTorch counterpart not run: {e}");
-                None
+    let mut ours: Vec<Vec<ItemResult>> = vec![Vec::new(); items.len()];
+    let mut theirs: Vec<Vec<ItemResult>> = vec![Vec::new(); items.len()];
+    let mut torch_ok = args.torch;
+    for run in 0..args.runs {
+        for (i, item) in items.iter().enumerate() {
+            eprintln!("  run {}/{}: {item} ...", run + 1, args.runs);
+            ours[i].push(run_child(&exe, threads, item, args.quick));
+            if torch_ok {
+                match run_torch(&args, threads, std::slice::from_ref(item)) {
+                    Ok(t) => theirs[i].extend(t),
+                    Err(e) => {
+                        println!("PyTorch counterpart not run: {e}");
+                        torch_ok = false;
+                    }
+                }
             }
         }
-    } else {
-        None
-    };
+    }
+    let ours: Vec<ItemResult> = ours.iter().map(|r| median_result(r)).collect();
+    let torch: Option<Vec<ItemResult>> =
+        torch_ok.then(|| theirs.iter().map(|r| median_result(r)).collect());
     print_table(&ours, torch.as_deref());
     if let Some(path) = &args.json {
         let doc = serde_json::json!({ "threads": threads, "hint": ours, "torch": torch });
@@ -117,6 +136,50 @@ pub fn run(args: BenchArgs) -> Result<(), String> {
         println!("wrote {}", path.display());
     }
     Ok(())
+}
+
+/// One result from several runs of an item: per figure the median wall and CPU
+/// readings, the largest peak, the first error if every run failed.
+fn median_result(runs: &[ItemResult]) -> ItemResult {
+    let ok: Vec<&ItemResult> = runs.iter().filter(|r| r.error.is_none()).collect();
+    let Some(first) = ok.first() else {
+        return runs[0].clone();
+    };
+    let median = |mut v: Vec<f64>| -> Option<f64> {
+        if v.is_empty() {
+            return None;
+        }
+        v.sort_by(f64::total_cmp);
+        let n = v.len();
+        Some(if n % 2 == 1 {
+            v[n / 2]
+        } else {
+            0.5 * (v[n / 2 - 1] + v[n / 2])
+        })
+    };
+    let metrics = first
+        .metrics
+        .iter()
+        .map(|m| {
+            let same = |r: &&ItemResult| r.metrics.iter().find(|x| x.key == m.key).cloned();
+            let all: Vec<Metric> = ok.iter().filter_map(same).collect();
+            Metric {
+                key: m.key.clone(),
+                unit: m.unit.clone(),
+                wall: median(all.iter().map(|x| x.wall).collect()).unwrap_or(m.wall),
+                cpu: median(all.iter().filter_map(|x| x.cpu).collect()),
+            }
+        })
+        .collect();
+    ItemResult {
+        item: first.item.clone(),
+        metrics,
+        peak_rss_mib: ok
+            .iter()
+            .filter_map(|r| r.peak_rss_mib)
+            .fold(None, |a: Option<f64>, b| Some(a.map_or(b, |a| a.max(b)))),
+        error: None,
+    }
 }
 
 /// Runs one item in a child process and reads its result line.
@@ -287,4 +350,43 @@ fn write_atomic(path: &Path, text: &str) -> Result<(), String> {
     let tmp = path.with_extension("json.tmp");
     std::fs::write(&tmp, text).map_err(|e| format!("--json {}: {e}", tmp.display()))?;
     std::fs::rename(&tmp, path).map_err(|e| format!("--json {}: {e}", path.display()))
+}
+
+#[cfg(test)]
+mod median_tests {
+    use super::*;
+
+    fn result(wall: f64, cpu: Option<f64>, peak: f64, error: bool) -> ItemResult {
+        ItemResult {
+            item: "encoder_d128".into(),
+            metrics: vec![Metric {
+                key: "encoder.d128".into(),
+                unit: "ms".into(),
+                wall,
+                cpu,
+            }],
+            peak_rss_mib: Some(peak),
+            error: error.then(|| "crashed".to_string()),
+        }
+    }
+
+    #[test]
+    fn runs_combine_into_medians_and_the_largest_peak() {
+        let runs = [
+            result(30.0, Some(29.0), 20.0, false),
+            result(10.0, None, 25.0, false),
+            result(99.0, Some(99.0), 90.0, true),
+            result(20.0, Some(19.0), 22.0, false),
+        ];
+        let m = median_result(&runs);
+        assert!(m.error.is_none());
+        assert_eq!(
+            m.metrics[0].wall, 20.0,
+            "median of 30, 10, 20 (the failed run is ignored)"
+        );
+        assert_eq!(m.metrics[0].cpu, Some(24.0), "median of 29 and 19");
+        assert_eq!(m.peak_rss_mib, Some(25.0));
+        let failed = median_result(&runs[2..3]);
+        assert_eq!(failed.error.as_deref(), Some("crashed"));
+    }
 }
