@@ -19,6 +19,7 @@ pub mod interaction_losses;
 pub mod io;
 pub mod motion_stats;
 pub mod motion_stats_cli;
+pub mod motion_stats_table;
 pub mod progress;
 pub mod retarget;
 pub mod rotations;
