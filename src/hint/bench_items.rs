@@ -264,7 +264,6 @@ fn denoiser_train(preset: &str, reps: usize) -> Metric {
     let params = named_params(&model, "");
     let mut opt = AdamW::new(AdamWConfig::default());
     let mut rng = SeededRng::new(3);
-    let text = text_condition(&mut rng);
     let second = Rigid {
         r: glam::Mat3::from_rotation_y(2.5),
         t: glam::Vec3::new(0.8, 0.0, -0.4),
@@ -280,7 +279,10 @@ fn denoiser_train(preset: &str, reps: usize) -> Metric {
                 .collect(),
             futures: (0..2).map(|_| rng.normal_vec(K * D)).collect(),
             future_frames: vec![Rigid::IDENTITY, second],
-            text: text.clone(),
+            // A caption per scene, as PyTorch's counterpart has: hint projects the text
+            // memory once per distinct caption, so one caption for the whole batch would
+            // flatter it. Both persons of a scene share theirs, as in training.
+            text: text_condition(&mut rng),
             seq_index: i % 8,
             total_frames: 300,
         })

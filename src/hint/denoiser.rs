@@ -36,7 +36,9 @@ use crate::tensor::{SeededRng, Tensor};
 use serde::{Deserialize, Serialize};
 
 mod cache;
+mod memory;
 pub use cache::WindowCache;
+use memory::Memories;
 
 /// Largest window index the sequence-index embedding covers (larger ones are clamped).
 pub const MAX_SEQ_INDEX: usize = 1024;
@@ -142,7 +144,7 @@ impl Block {
             .partners
             .as_ref()
             .map(|(p, _)| self.partner_attn.memory_kv(p));
-        (p, self.text_attn.memory_kv(&mem.text))
+        (p, mem.text_per_row(self.text_attn.memory_kv(&mem.text)))
     }
 
     /// The block on tokens `x` given its modulations and memory keys/values. Dropout
@@ -181,13 +183,6 @@ impl Module for Block {
         v.child("linear1", &self.linear1);
         v.child("linear2", &self.linear2);
     }
-}
-
-/// The projected cross-attention memories of one batch.
-struct Memories {
-    partners: Option<(Var, Vec<bool>)>,
-    text: Var,
-    text_mask: Vec<bool>,
 }
 
 /// The interaction-aware denoiser (module docs).
@@ -360,42 +355,6 @@ impl Denoiser {
         let tokens = x.shape()[1];
         let last = x.narrow(1, tokens - 1, 1).reshape(&[b, d]);
         self.out.forward(&self.final_norm.forward(&last))
-    }
-
-    fn memories(&self, c: &WindowConditions) -> Memories {
-        let s = self.config.switches;
-        let b = c.rows();
-        let partners = if s.partners {
-            let p = self
-                .partner_in
-                .forward(&Var::constant(c.partners.clone()))
-                .add(&self.relative_in.forward(&Var::constant(c.relative.clone())));
-            Some((self.partner_slots.forward(&p), c.partner_mask.clone()))
-        } else {
-            None
-        };
-        // [E_word ; e]: keep the word tokens and/or the command token per the switches.
-        // Each row's command token is its last unmasked token.
-        let l = c.text_len();
-        let mut text = c.text.clone();
-        let mut mask = c.text_mask.clone();
-        for i in 0..b {
-            let valid = (0..l).filter(|&k| !c.text_mask[i * l + k]).count();
-            for k in 0..valid {
-                let is_command = k + 1 == valid;
-                let keep = if is_command { s.command } else { s.words };
-                if !keep {
-                    mask[i * l + k] = true;
-                    let row = (i * l + k) * TEXT_DIM;
-                    text.data_mut()[row..row + TEXT_DIM].fill(0.0);
-                }
-            }
-        }
-        Memories {
-            partners,
-            text: self.text_in.forward(&Var::constant(text)),
-            text_mask: mask,
-        }
     }
 }
 
