@@ -150,39 +150,6 @@ fn silu_grad(x: f32) -> f32 {
     s * (1.0 + x * (1.0 - s))
 }
 
-/// `y[i] = f(x[i])` over one chunk, the loop the compiler vectorises.
-#[inline(always)]
-fn map_plain<F: Fn(f32) -> f32>(x: &[f32], y: &mut [f32], f: &F) {
-    for (o, &v) in y.iter_mut().zip(x) {
-        *o = f(v);
-    }
-}
-
-/// `dx[i] = dy[i] · f(x[i])` over one chunk.
-#[inline(always)]
-fn grad_plain<F: Fn(f32) -> f32>(x: &[f32], dy: &[f32], dx: &mut [f32], f: &F) {
-    // Two simple passes vectorise better than one loop over three slices.
-    map_plain(x, dx, f);
-    for (o, &d) in dx.iter_mut().zip(dy) {
-        *o *= d;
-    }
-}
-
-/// The same loops compiled for AVX2 (8 lanes instead of SSE2's 4). No fused
-/// multiply-adds are formed (Rust never contracts `a * b + c`), so every lane
-/// computes exactly what the SSE2 loop computes: same bits on any machine.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn map_avx2<F: Fn(f32) -> f32>(x: &[f32], y: &mut [f32], f: &F) {
-    map_plain(x, y, f)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn grad_avx2<F: Fn(f32) -> f32>(x: &[f32], dy: &[f32], dx: &mut [f32], f: &F) {
-    grad_plain(x, dy, dx, f)
-}
-
 /// Whether the AVX2 loops may run (detected once by std, then a cached load).
 #[inline]
 fn has_avx2() -> bool {
@@ -196,78 +163,119 @@ fn has_avx2() -> bool {
     }
 }
 
-fn map(op: &str, x: &[f32], y: &mut [f32], f: impl Fn(f32) -> f32 + Sync) {
-    assert_eq!(
-        x.len(),
-        y.len(),
-        "{op}: input of {} values, output of {}",
-        x.len(),
-        y.len()
-    );
-    let avx2 = has_avx2();
-    for_each_chunk(y, |off, ys| {
-        let xs = &x[off..off + ys.len()];
-        #[cfg(target_arch = "x86_64")]
-        if avx2 {
-            // SAFETY: AVX2 was detected at run time.
-            return unsafe { map_avx2(xs, ys, &f) };
+/// Generates, for one activation with scalar value `$one` and derivative `$grad`,
+/// the public forward slice kernel `$fwd` and backward slice kernel `$bwd`.
+///
+/// Each kernel has a plain loop and the same loop compiled for AVX2 (8 lanes
+/// instead of SSE2's 4), both calling `$one`/`$grad` directly. They are written
+/// per activation rather than once over a generic `impl Fn(f32) -> f32`: a fn
+/// item passed that way reached the loop through the `Fn::call` shim, which
+/// LLVM did not inline into the `#[target_feature]` function, so every element
+/// paid a scalar call and nothing was vectorised. No fused multiply-adds are
+/// formed (Rust never contracts `a * b + c`), so every lane computes exactly
+/// what the scalar function computes: same bits on any machine and for any
+/// thread count (`simd_paths_match_scalar_functions_bit_for_bit` checks it).
+macro_rules! activation_kernels {
+    ($fwd:ident, $bwd:ident, $one:ident, $grad:ident, $fwd_doc:literal, $bwd_doc:literal) => {
+        #[doc = $fwd_doc]
+        pub fn $fwd(x: &[f32], y: &mut [f32]) {
+            #[inline(always)]
+            fn plain(x: &[f32], y: &mut [f32]) {
+                for (o, &v) in y.iter_mut().zip(x) {
+                    *o = $one(v);
+                }
+            }
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx2")]
+            unsafe fn avx2(x: &[f32], y: &mut [f32]) {
+                plain(x, y)
+            }
+            assert_eq!(
+                x.len(),
+                y.len(),
+                "{}: input of {} values, output of {}",
+                stringify!($fwd),
+                x.len(),
+                y.len()
+            );
+            let avx2_ok = has_avx2();
+            for_each_chunk(y, |off, ys| {
+                let xs = &x[off..off + ys.len()];
+                #[cfg(target_arch = "x86_64")]
+                if avx2_ok {
+                    // SAFETY: AVX2 was detected at run time.
+                    return unsafe { avx2(xs, ys) };
+                }
+                let _ = avx2_ok;
+                plain(xs, ys)
+            });
         }
-        let _ = avx2;
-        map_plain(xs, ys, &f)
-    });
-}
 
-fn map_grad(op: &str, x: &[f32], dy: &[f32], dx: &mut [f32], f: impl Fn(f32) -> f32 + Sync) {
-    assert!(
-        x.len() == dy.len() && x.len() == dx.len(),
-        "{op}: x of {} values, dy of {}, dx of {}",
-        x.len(),
-        dy.len(),
-        dx.len()
-    );
-    let avx2 = has_avx2();
-    for_each_chunk(dx, |off, gs| {
-        let n = gs.len();
-        let (xs, ds) = (&x[off..off + n], &dy[off..off + n]);
-        #[cfg(target_arch = "x86_64")]
-        if avx2 {
-            // SAFETY: AVX2 was detected at run time.
-            return unsafe { grad_avx2(xs, ds, gs, &f) };
+        #[doc = $bwd_doc]
+        pub fn $bwd(x: &[f32], dy: &[f32], dx: &mut [f32]) {
+            // One pass over three slices: the derivative and the product with
+            // `dy` stay in registers.
+            #[inline(always)]
+            fn plain(x: &[f32], dy: &[f32], dx: &mut [f32]) {
+                for ((o, &v), &d) in dx.iter_mut().zip(x).zip(dy) {
+                    *o = d * $grad(v);
+                }
+            }
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx2")]
+            unsafe fn avx2(x: &[f32], dy: &[f32], dx: &mut [f32]) {
+                plain(x, dy, dx)
+            }
+            assert!(
+                x.len() == dy.len() && x.len() == dx.len(),
+                "{}: x of {} values, dy of {}, dx of {}",
+                stringify!($bwd),
+                x.len(),
+                dy.len(),
+                dx.len()
+            );
+            let avx2_ok = has_avx2();
+            for_each_chunk(dx, |off, gs| {
+                let n = gs.len();
+                let (xs, ds) = (&x[off..off + n], &dy[off..off + n]);
+                #[cfg(target_arch = "x86_64")]
+                if avx2_ok {
+                    // SAFETY: AVX2 was detected at run time.
+                    return unsafe { avx2(xs, ds, gs) };
+                }
+                let _ = avx2_ok;
+                plain(xs, ds, gs)
+            });
         }
-        let _ = avx2;
-        grad_plain(xs, ds, gs, &f)
-    });
+    };
 }
 
-/// `y = x·Φ(x)` elementwise (GELU, erf form).
-pub fn gelu_erf_slice(x: &[f32], y: &mut [f32]) {
-    map("gelu_erf", x, y, gelu_erf_one);
-}
+activation_kernels!(
+    gelu_erf_slice,
+    gelu_erf_backward_slice,
+    gelu_erf_one,
+    gelu_erf_grad,
+    "`y = x·Φ(x)` elementwise (GELU, erf form).",
+    "`dx = dy · (Φ(x) + x·φ(x))` elementwise."
+);
 
-/// `dx = dy · (Φ(x) + x·φ(x))` elementwise.
-pub fn gelu_erf_backward_slice(x: &[f32], dy: &[f32], dx: &mut [f32]) {
-    map_grad("gelu_erf_backward", x, dy, dx, gelu_erf_grad);
-}
+activation_kernels!(
+    gelu_tanh_slice,
+    gelu_tanh_backward_slice,
+    gelu_tanh_one,
+    gelu_tanh_grad,
+    "`y = x/2 · (1 + tanh(√(2/π)(x + 0.044715x³)))` elementwise.",
+    "Derivative of [`gelu_tanh_slice`] times `dy`, elementwise."
+);
 
-/// `y = x/2 · (1 + tanh(√(2/π)(x + 0.044715x³)))` elementwise.
-pub fn gelu_tanh_slice(x: &[f32], y: &mut [f32]) {
-    map("gelu_tanh", x, y, gelu_tanh_one);
-}
-
-/// Derivative of [`gelu_tanh_slice`] times `dy`, elementwise.
-pub fn gelu_tanh_backward_slice(x: &[f32], dy: &[f32], dx: &mut [f32]) {
-    map_grad("gelu_tanh_backward", x, dy, dx, gelu_tanh_grad);
-}
-
-/// `y = x·σ(x)` elementwise (SiLU).
-pub fn silu_slice(x: &[f32], y: &mut [f32]) {
-    map("silu", x, y, silu_one);
-}
-
-/// `dx = dy · σ(x)(1 + x(1 - σ(x)))` elementwise.
-pub fn silu_backward_slice(x: &[f32], dy: &[f32], dx: &mut [f32]) {
-    map_grad("silu_backward", x, dy, dx, silu_grad);
-}
+activation_kernels!(
+    silu_slice,
+    silu_backward_slice,
+    silu_one,
+    silu_grad,
+    "`y = x·σ(x)` elementwise (SiLU).",
+    "`dx = dy · σ(x)(1 + x(1 - σ(x)))` elementwise."
+);
 
 /// Reference `erf` in `f64`: the Maclaurin series for `|x| < 3` (terms until
 /// they stop mattering), the continued fraction of `erfc` beyond.
@@ -404,6 +412,86 @@ mod tests {
                 bwd(&x, &dy, &mut dx);
                 let fd = finite_diff(&x, &dy, |xs| xs.iter().map(|&v| naive(v)).collect());
                 assert_close(&dx, &fd, 1e-5, 1e-5, &format!("{name} backward"));
+            }
+        }
+    }
+
+    /// Inputs for the bit-for-bit test: a fine grid over the interesting range,
+    /// wide random values, tiny and huge magnitudes, and the special values.
+    fn bit_test_inputs() -> Vec<f32> {
+        let mut x: Vec<f32> = (-200_000..=200_000).map(|i| i as f32 * 1e-4).collect();
+        let mut rng = SeededRng::new(5);
+        x.extend(rng.normal_vec(50_001).iter().map(|v| v * 12.0));
+        x.extend([
+            0.0,
+            -0.0,
+            1e-30,
+            -1e-30,
+            1e-40,
+            90.0,
+            -90.0,
+            1e30,
+            -1e30,
+            f32::MAX,
+            f32::MIN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::NAN,
+        ]);
+        x
+    }
+
+    #[test]
+    fn simd_paths_match_scalar_functions_bit_for_bit() {
+        use std::hint::black_box;
+        let x = bit_test_inputs();
+        let dy: Vec<f32> = SeededRng::new(6).normal_vec(x.len());
+        type Kernel = (
+            &'static str,
+            fn(&[f32], &mut [f32]),
+            fn(&[f32], &[f32], &mut [f32]),
+            fn(f32) -> f32,
+            fn(f32) -> f32,
+        );
+        let kernels: [Kernel; 3] = [
+            (
+                "gelu_erf",
+                gelu_erf_slice,
+                gelu_erf_backward_slice,
+                gelu_erf_one,
+                gelu_erf_grad,
+            ),
+            (
+                "gelu_tanh",
+                gelu_tanh_slice,
+                gelu_tanh_backward_slice,
+                gelu_tanh_one,
+                gelu_tanh_grad,
+            ),
+            ("silu", silu_slice, silu_backward_slice, silu_one, silu_grad),
+        ];
+        let same = |a: f32, b: f32| a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan());
+        for (name, fwd, bwd, one, grad) in kernels {
+            // The reference calls the scalar function one element at a time through
+            // black_box, so it cannot be vectorised.
+            let (one, grad) = (black_box(one), black_box(grad));
+            let mut y = vec![0.0; x.len()];
+            let mut dx = vec![0.0; x.len()];
+            fwd(&x, &mut y);
+            bwd(&x, &dy, &mut dx);
+            for i in 0..x.len() {
+                let want = one(black_box(x[i]));
+                assert!(same(y[i], want), "{name}({}) = {} vs {want}", x[i], y[i]);
+                let want = dy[i] * grad(black_box(x[i]));
+                assert!(same(dx[i], want), "{name}'({}): {} vs {want}", x[i], dx[i]);
+            }
+            // Odd lengths and offsets exercise the loops' remainders.
+            for n in [1usize, 3, 8, 13, 31] {
+                let mut y = vec![0.0; n];
+                fwd(&x[7..7 + n], &mut y);
+                for (j, &v) in y.iter().enumerate() {
+                    assert!(same(v, one(black_box(x[7 + j]))), "{name} len {n}");
+                }
             }
         }
     }
