@@ -24,8 +24,8 @@ mod softmax;
 
 pub use activation::{
     erf, erf_naive, exp, gelu_erf_backward_slice, gelu_erf_naive, gelu_erf_slice,
-    gelu_tanh_backward_slice, gelu_tanh_naive, gelu_tanh_slice, silu_backward_slice, silu_naive,
-    silu_slice,
+    gelu_erf_with_grad_slice, gelu_tanh_backward_slice, gelu_tanh_naive, gelu_tanh_slice,
+    gelu_tanh_with_grad_slice, silu_backward_slice, silu_naive, silu_slice, silu_with_grad_slice,
 };
 pub use layer_norm::{
     layer_norm_backward, layer_norm_backward_rows, layer_norm_naive, layer_norm_rows,

@@ -1,22 +1,44 @@
 //! Activations: `relu`, `tanh`, `sigmoid`, and through [`crate::tensor::kernels`]
 //! `gelu` (exact, erf form), `gelu_tanh` (tanh approximation) and `silu`.
 //!
-//! All are elementwise over any shape. GELU and SiLU save their input and call the
-//! kernel's backward maths; the others save their output, from which the derivative
-//! follows directly (`tanh' = 1 - y²`, `σ' = y(1 - y)`, `relu' = [y > 0]`).
+//! All are elementwise over any shape. In training GELU and SiLU compute their value and
+//! their derivative `f'(x)` in one kernel pass (sharing the `erf`, `tanh` or sigmoid) and
+//! save only `f'(x)`, so the backward is one product `dx = dy ⊙ f'(x)` done in place on
+//! the output gradient; the bits are those of the kernel's separate backward. The others
+//! save their output, from which the derivative follows directly (`tanh' = 1 - y²`,
+//! `σ' = y(1 - y)`, `relu' = [y > 0]`).
 
 use super::elementwise::unary;
+use super::par_chunks;
 use crate::autograd::tape::{needs_grad, Var};
 use crate::tensor::{kernels, Tensor};
 
-/// `y = fwd(x)` with the kernel's backward `dx = bwd(x, dy)`; saves `x` only.
-fn kernel_map(x: &Var, fwd: fn(&Tensor) -> Tensor, bwd: fn(&Tensor, &Tensor) -> Tensor) -> Var {
+/// The value kernel `fwd(x, y)` and the value-and-derivative kernel `both(x, y, dydx)`
+/// of one activation.
+type Kernels = (fn(&[f32], &mut [f32]), fn(&[f32], &mut [f32], &mut [f32]));
+
+/// `y = f(x)` through the kernels `(fwd, both)`: the value alone when no gradient is
+/// wanted, otherwise the value and `f'(x)`, which is all the backward needs.
+fn kernel_map(x: &Var, (fwd, both): Kernels) -> Var {
     let xv = x.value();
-    let y = fwd(&xv);
+    let mut y = Tensor::zeros(xv.shape());
     if !needs_grad(&[x]) {
+        fwd(xv.data(), y.data_mut());
         return Var::untracked(y);
     }
-    Var::from_op(y, &[x], move |g| vec![Some(bwd(&xv, &g))])
+    let mut dydx = Tensor::zeros(xv.shape());
+    both(xv.data(), y.data_mut(), dydx.data_mut());
+    drop(xv);
+    Var::from_op(y, &[x], move |mut g| {
+        let d = dydx.data();
+        par_chunks(g.data_mut(), |off, c| {
+            let n = c.len();
+            for (gi, &di) in c.iter_mut().zip(&d[off..off + n]) {
+                *gi *= di;
+            }
+        });
+        vec![Some(g)]
+    })
 }
 
 impl Var {
@@ -41,17 +63,23 @@ impl Var {
 
     /// GELU with the exact Gaussian CDF, `x·Φ(x)` (PyTorch's default `gelu`).
     pub fn gelu(&self) -> Var {
-        kernel_map(self, kernels::gelu_erf, kernels::gelu_erf_backward)
+        kernel_map(
+            self,
+            (kernels::gelu_erf_slice, kernels::gelu_erf_with_grad_slice),
+        )
     }
 
     /// GELU with the tanh approximation of `Φ` (PyTorch's `approximate="tanh"`).
     pub fn gelu_tanh(&self) -> Var {
-        kernel_map(self, kernels::gelu_tanh, kernels::gelu_tanh_backward)
+        kernel_map(
+            self,
+            (kernels::gelu_tanh_slice, kernels::gelu_tanh_with_grad_slice),
+        )
     }
 
     /// SiLU (swish), `x·σ(x)`.
     pub fn silu(&self) -> Var {
-        kernel_map(self, kernels::silu, kernels::silu_backward)
+        kernel_map(self, (kernels::silu_slice, kernels::silu_with_grad_slice))
     }
 }
 
@@ -71,6 +99,42 @@ mod tests {
         assert_gradients("gelu", |v| v[0].gelu(), &[&x]);
         assert_gradients("gelu_tanh", |v| v[0].gelu_tanh(), &[&x]);
         assert_gradients("silu", |v| v[0].silu(), &[&x]);
+    }
+
+    #[test]
+    fn saved_derivative_gives_the_bits_of_the_separate_backward() {
+        use crate::tensor::kernels;
+        let x = Tensor::randn(&[64, 600], 12).map(|v| 3.0 * v);
+        let dy = Tensor::randn(&[64, 600], 13);
+        type Case = (
+            fn(&Var) -> Var,
+            fn(&[f32], &mut [f32]),
+            fn(&[f32], &[f32], &mut [f32]),
+        );
+        let cases: [Case; 3] = [
+            (
+                Var::gelu,
+                kernels::gelu_erf_slice,
+                kernels::gelu_erf_backward_slice,
+            ),
+            (
+                Var::gelu_tanh,
+                kernels::gelu_tanh_slice,
+                kernels::gelu_tanh_backward_slice,
+            ),
+            (Var::silu, kernels::silu_slice, kernels::silu_backward_slice),
+        ];
+        for (op, fwd, bwd) in cases {
+            let v = Var::param(x.clone());
+            let y = op(&v);
+            let mut want_y = vec![0.0; x.numel()];
+            fwd(x.data(), &mut want_y);
+            assert_eq!(y.value().data(), &want_y[..]);
+            let g = y.backward_with(dy.clone());
+            let mut want = vec![0.0; x.numel()];
+            bwd(x.data(), dy.data(), &mut want);
+            assert_eq!(g.get(&v).unwrap().data(), &want[..]);
+        }
     }
 
     #[test]

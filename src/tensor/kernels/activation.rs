@@ -113,6 +113,16 @@ fn gelu_erf_grad(x: f32) -> f32 {
     cdf + x * INV_SQRT_2PI * exp(-0.5 * x * x)
 }
 
+/// [`gelu_erf_one`] and [`gelu_erf_grad`] at once, sharing the `erf`; the
+/// same operations in the same order, so the same bits as the two apart.
+#[inline(always)]
+fn gelu_erf_both(x: f32) -> (f32, f32) {
+    let e = erf(x * std::f32::consts::FRAC_1_SQRT_2);
+    let y = 0.5 * x * (1.0 + e);
+    let cdf = 0.5 * (1.0 + e);
+    (y, cdf + x * INV_SQRT_2PI * exp(-0.5 * x * x))
+}
+
 #[inline(always)]
 fn gelu_tanh_one(x: f32) -> f32 {
     let u = SQRT_2_OVER_PI * (x + GELU_TANH_CUBIC * x * x * x);
@@ -134,6 +144,16 @@ fn gelu_tanh_grad(x: f32) -> f32 {
     0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * du
 }
 
+/// [`gelu_tanh_one`] and [`gelu_tanh_grad`] at once, sharing the `tanh`.
+#[inline(always)]
+fn gelu_tanh_both(x: f32) -> (f32, f32) {
+    let u = SQRT_2_OVER_PI * (x + GELU_TANH_CUBIC * x * x * x);
+    let t = tanh(u);
+    let du = SQRT_2_OVER_PI * (1.0 + 3.0 * GELU_TANH_CUBIC * x * x);
+    let y = 0.5 * x * (1.0 + t);
+    (y, 0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * du)
+}
+
 #[inline(always)]
 fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + exp(-x))
@@ -148,6 +168,13 @@ fn silu_one(x: f32) -> f32 {
 fn silu_grad(x: f32) -> f32 {
     let s = sigmoid(x);
     s * (1.0 + x * (1.0 - s))
+}
+
+/// [`silu_one`] and [`silu_grad`] at once, sharing the sigmoid.
+#[inline(always)]
+fn silu_both(x: f32) -> (f32, f32) {
+    let s = sigmoid(x);
+    (x * s, s * (1.0 + x * (1.0 - s)))
 }
 
 /// Whether the AVX2 loops may run (detected once by std, then a cached load).
@@ -176,7 +203,11 @@ fn has_avx2() -> bool {
 /// what the scalar function computes: same bits on any machine and for any
 /// thread count (`simd_paths_match_scalar_functions_bit_for_bit` checks it).
 macro_rules! activation_kernels {
-    ($fwd:ident, $bwd:ident, $one:ident, $grad:ident, $fwd_doc:literal, $bwd_doc:literal) => {
+    (
+        $fwd:ident, $bwd:ident, $both_slice:ident,
+        $one:ident, $grad:ident, $both:ident,
+        $fwd_doc:literal, $bwd_doc:literal, $both_doc:literal
+    ) => {
         #[doc = $fwd_doc]
         pub fn $fwd(x: &[f32], y: &mut [f32]) {
             #[inline(always)]
@@ -247,34 +278,102 @@ macro_rules! activation_kernels {
                 plain(xs, ds, gs)
             });
         }
+
+        #[doc = $both_doc]
+        pub fn $both_slice(x: &[f32], y: &mut [f32], dydx: &mut [f32]) {
+            #[inline(always)]
+            fn plain(x: &[f32], y: &mut [f32], dydx: &mut [f32]) {
+                for ((o, g), &v) in y.iter_mut().zip(dydx.iter_mut()).zip(x) {
+                    (*o, *g) = $both(v);
+                }
+            }
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx2")]
+            unsafe fn avx2(x: &[f32], y: &mut [f32], dydx: &mut [f32]) {
+                plain(x, y, dydx)
+            }
+            assert!(
+                x.len() == y.len() && x.len() == dydx.len(),
+                "{}: x of {} values, y of {}, dydx of {}",
+                stringify!($both_slice),
+                x.len(),
+                y.len(),
+                dydx.len()
+            );
+            let avx2_ok = has_avx2();
+            // The derivative buffer is split into the same chunks as `y`, so each
+            // task owns its piece of both outputs.
+            let dydx = SyncPtr(dydx.as_mut_ptr());
+            for_each_chunk(y, |off, ys| {
+                let n = ys.len();
+                // SAFETY: `for_each_chunk` hands out disjoint `off..off + n` ranges
+                // of `y`, and `dydx` has the same length, so these ranges of `dydx`
+                // are disjoint too and each is written by one task only.
+                let gs = unsafe { std::slice::from_raw_parts_mut(dydx.get().add(off), n) };
+                let xs = &x[off..off + n];
+                #[cfg(target_arch = "x86_64")]
+                if avx2_ok {
+                    // SAFETY: AVX2 was detected at run time.
+                    return unsafe { avx2(xs, ys, gs) };
+                }
+                let _ = avx2_ok;
+                plain(xs, ys, gs)
+            });
+        }
     };
+}
+
+/// A raw pointer that may be shared across the rayon tasks of one kernel, each
+/// of which writes a disjoint range through it.
+#[derive(Clone, Copy)]
+struct SyncPtr(*mut f32);
+// SAFETY: only used for disjoint writes, see the call site.
+unsafe impl Send for SyncPtr {}
+// SAFETY: as above.
+unsafe impl Sync for SyncPtr {}
+
+impl SyncPtr {
+    /// The pointer (a method, so closures capture the whole `SyncPtr`).
+    fn get(self) -> *mut f32 {
+        self.0
+    }
 }
 
 activation_kernels!(
     gelu_erf_slice,
     gelu_erf_backward_slice,
+    gelu_erf_with_grad_slice,
     gelu_erf_one,
     gelu_erf_grad,
+    gelu_erf_both,
     "`y = x·Φ(x)` elementwise (GELU, erf form).",
-    "`dx = dy · (Φ(x) + x·φ(x))` elementwise."
+    "`dx = dy · (Φ(x) + x·φ(x))` elementwise.",
+    "`y = x·Φ(x)` and `dydx = Φ(x) + x·φ(x)` elementwise, one `erf` for both \
+     (what training wants: the backward is then a product)."
 );
 
 activation_kernels!(
     gelu_tanh_slice,
     gelu_tanh_backward_slice,
+    gelu_tanh_with_grad_slice,
     gelu_tanh_one,
     gelu_tanh_grad,
+    gelu_tanh_both,
     "`y = x/2 · (1 + tanh(√(2/π)(x + 0.044715x³)))` elementwise.",
-    "Derivative of [`gelu_tanh_slice`] times `dy`, elementwise."
+    "Derivative of [`gelu_tanh_slice`] times `dy`, elementwise.",
+    "[`gelu_tanh_slice`] and its derivative `dydx` elementwise, one `tanh` for both."
 );
 
 activation_kernels!(
     silu_slice,
     silu_backward_slice,
+    silu_with_grad_slice,
     silu_one,
     silu_grad,
+    silu_both,
     "`y = x·σ(x)` elementwise (SiLU).",
-    "`dx = dy · σ(x)(1 + x(1 - σ(x)))` elementwise."
+    "`dx = dy · σ(x)(1 + x(1 - σ(x)))` elementwise.",
+    "`y = x·σ(x)` and `dydx = σ(x)(1 + x(1 - σ(x)))` elementwise, one `σ` for both."
 );
 
 /// Reference `erf` in `f64`: the Maclaurin series for `|x| < 3` (terms until
@@ -450,6 +549,7 @@ mod tests {
             &'static str,
             fn(&[f32], &mut [f32]),
             fn(&[f32], &[f32], &mut [f32]),
+            fn(&[f32], &mut [f32], &mut [f32]),
             fn(f32) -> f32,
             fn(f32) -> f32,
         );
@@ -458,6 +558,7 @@ mod tests {
                 "gelu_erf",
                 gelu_erf_slice,
                 gelu_erf_backward_slice,
+                gelu_erf_with_grad_slice,
                 gelu_erf_one,
                 gelu_erf_grad,
             ),
@@ -465,13 +566,21 @@ mod tests {
                 "gelu_tanh",
                 gelu_tanh_slice,
                 gelu_tanh_backward_slice,
+                gelu_tanh_with_grad_slice,
                 gelu_tanh_one,
                 gelu_tanh_grad,
             ),
-            ("silu", silu_slice, silu_backward_slice, silu_one, silu_grad),
+            (
+                "silu",
+                silu_slice,
+                silu_backward_slice,
+                silu_with_grad_slice,
+                silu_one,
+                silu_grad,
+            ),
         ];
         let same = |a: f32, b: f32| a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan());
-        for (name, fwd, bwd, one, grad) in kernels {
+        for (name, fwd, bwd, both, one, grad) in kernels {
             // The reference calls the scalar function one element at a time through
             // black_box, so it cannot be vectorised.
             let (one, grad) = (black_box(one), black_box(grad));
@@ -479,10 +588,16 @@ mod tests {
             let mut dx = vec![0.0; x.len()];
             fwd(&x, &mut y);
             bwd(&x, &dy, &mut dx);
+            let mut y2 = vec![0.0; x.len()];
+            let mut g2 = vec![0.0; x.len()];
+            both(&x, &mut y2, &mut g2);
             for i in 0..x.len() {
                 let want = one(black_box(x[i]));
                 assert!(same(y[i], want), "{name}({}) = {} vs {want}", x[i], y[i]);
-                let want = dy[i] * grad(black_box(x[i]));
+                assert!(same(y2[i], want), "{name} fused value at {}", x[i]);
+                let g = grad(black_box(x[i]));
+                assert!(same(g2[i], g), "{name} fused derivative at {}", x[i]);
+                let want = dy[i] * g;
                 assert!(same(dx[i], want), "{name}'({}): {} vs {want}", x[i], dx[i]);
             }
             // Odd lengths and offsets exercise the loops' remainders.
