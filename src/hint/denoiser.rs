@@ -289,22 +289,32 @@ impl Denoiser {
 
     /// The H history tokens and the latent token `[B, H+1, d]` (module docs).
     fn tokens(&self, x_t: &Var, c: &WindowConditions) -> Var {
+        self.tokens_with(x_t, self.history_tokens(c).as_ref())
+    }
+
+    /// The projected history `[B, H, d]` (before e_s), when the history is on.
+    fn history_tokens(&self, c: &WindowConditions) -> Option<Var> {
+        let on = self.config.switches.history;
+        on.then(|| self.history_in.forward(&Var::constant(c.history.clone())))
+    }
+
+    /// [`Denoiser::tokens`] from the [`Denoiser::history_tokens`] `h`.
+    fn tokens_with(&self, x_t: &Var, h: Option<&Var>) -> Var {
         let cfg = &self.config;
         let s = cfg.switches;
-        let b = c.rows();
+        let b = x_t.shape()[0];
         assert!(
-            x_t.shape() == [b, cfg.latent_dim],
-            "Denoiser::forward: x_t {:?} for {b} condition rows (d_z {})",
+            x_t.shape() == [b, cfg.latent_dim] && h.is_none_or(|h| h.shape()[0] == b),
+            "Denoiser::forward: x_t {:?} for history tokens {:?} (d_z {})",
             x_t.shape(),
+            h.map(|h| h.shape()),
             cfg.latent_dim
         );
         let d = cfg.hidden;
         let latent = self.latent_in.forward(x_t).reshape(&[b, 1, d]);
-        let mut x = if s.history {
-            let h = self.history_in.forward(&Var::constant(c.history.clone()));
-            concat(&[&h, &latent], 1)
-        } else {
-            latent
+        let mut x = match h {
+            Some(h) => concat(&[h, &latent], 1),
+            None => latent,
         };
         if s.step_index {
             // e_s: the step index of each token inside the window (history frames
@@ -321,15 +331,18 @@ impl Denoiser {
 
     /// The AdaLN condition `[B, d]`: timestep embedding (+ position embeddings).
     fn condition(&self, t: &[usize], c: &WindowConditions) -> Var {
+        self.condition_rows(t, &c.seq_index, &c.total_frames)
+    }
+
+    /// [`Denoiser::condition`] of rows given by their step, window index and T_N.
+    fn condition_rows(&self, t: &[usize], seq_index: &[usize], total_frames: &[usize]) -> Var {
         let mut cond = self.time_embed.forward(t);
         if self.config.switches.position {
-            let seq: Vec<usize> = c
-                .seq_index
+            let seq: Vec<usize> = seq_index
                 .iter()
                 .map(|&i| i.min(MAX_SEQ_INDEX - 1))
                 .collect();
-            let len: Vec<usize> = c
-                .total_frames
+            let len: Vec<usize> = total_frames
                 .iter()
                 .map(|&n| n.min(MAX_TOTAL_FRAMES - 1))
                 .collect();

@@ -27,7 +27,10 @@ use super::dropout::Dropout;
 use super::init;
 use super::linear::Linear;
 use super::module::{Ctx, Module, ParamVisitor};
-use crate::autograd::{attention_packed, attention_q_kv, attention_qkv, AttentionMasks, Var};
+use crate::autograd::{
+    attention_packed, attention_q_kv, attention_qkv, needs_grad, AttentionMasks, Var,
+};
+use crate::tensor::gemm::{gemm, Transpose};
 use crate::tensor::{SeededRng, Tensor};
 
 /// Multi-head attention (self or cross), `nn.MultiheadAttention(E, H, dropout, batch_first=True)`.
@@ -78,9 +81,52 @@ impl MultiheadAttention {
     /// The whole range (self-attention's q, k, v) uses the packed weight as it is: a
     /// narrow would copy all 3E×E weights (and, in training, scatter their gradient back)
     /// for nothing.
+    /// Without gradients (inference) a part of the weight is read in place too: its rows
+    /// are one contiguous block of the row-major `[3E, E]` weight, so no copy is needed,
+    /// and the bias-then-accumulate GEMM is the one [`Var::linear`] runs (the same bits).
     fn project(&self, x: &Var, start: usize, len: usize) -> Var {
         if start == 0 && len == self.in_proj_weight.shape()[0] {
             return x.linear(&self.in_proj_weight, Some(&self.in_proj_bias));
+        }
+        if !needs_grad(&[x, &self.in_proj_weight, &self.in_proj_bias]) {
+            let (w, bias, xv) = (
+                self.in_proj_weight.value(),
+                self.in_proj_bias.value(),
+                x.value(),
+            );
+            let e = self.embed();
+            let rows = xv.numel() / e;
+            let mut y = Vec::with_capacity(rows * len);
+            for _ in 0..rows {
+                y.extend_from_slice(&bias.data()[start..start + len]);
+            }
+            let packed = crate::autograd::packed_weights::try_linear_rows(
+                rows,
+                xv.data(),
+                &self.in_proj_weight,
+                &w,
+                start,
+                len,
+                &mut y,
+                true,
+            );
+            if !packed {
+                let w = &w.data()[start * e..(start + len) * e];
+                gemm(
+                    rows,
+                    e,
+                    len,
+                    xv.data(),
+                    Transpose::N,
+                    w,
+                    Transpose::T,
+                    &mut y,
+                    true,
+                );
+            }
+            let mut shape = xv.shape().to_vec();
+            *shape.last_mut().expect("x is [B, T, E]") = len;
+            return Var::untracked(Tensor::from_vec(y, &shape));
         }
         let w = self.in_proj_weight.narrow(0, start, len);
         let b = self.in_proj_bias.narrow(0, start, len);
@@ -95,6 +141,35 @@ impl MultiheadAttention {
         let (b, t) = (x.shape()[0], x.shape()[1]);
         let (masks, p, seed) = self.attention_args(ctx, b, t, key_padding);
         let heads = attention_qkv(&qkv, self.heads, masks, p, seed);
+        self.out_proj.forward(&heads)
+    }
+
+    /// The last token's row `[B, 1, E]` of [`MultiheadAttention::forward_self`] on `x`
+    /// `[B, T, E]` (no key-padding mask), for a caller that reads only that token (the
+    /// denoiser's last block in generation). Keys and values of all T tokens, the
+    /// query of the last one: each query row is computed on its own, so these are the
+    /// bits of the full call's last row. Inference only (no gradients flow through it).
+    pub fn forward_self_last(&self, ctx: &Ctx, x: &Var) -> Var {
+        let e = self.embed();
+        self.check("x", x);
+        assert!(
+            !needs_grad(&[x, &self.in_proj_weight, &self.in_proj_bias]),
+            "MultiheadAttention::forward_self_last: inference only (call it under no_grad)"
+        );
+        let qkv = self.project(x, 0, 3 * e).value();
+        let (b, t) = (x.shape()[0], x.shape()[1]);
+        let mut q = Vec::with_capacity(b * e);
+        let mut kv = Vec::with_capacity(b * t * 2 * e);
+        for blk in qkv.data().chunks_exact(t * 3 * e) {
+            q.extend_from_slice(&blk[(t - 1) * 3 * e..(t - 1) * 3 * e + e]);
+            for row in blk.chunks_exact(3 * e) {
+                kv.extend_from_slice(&row[e..]);
+            }
+        }
+        let q = Var::constant(Tensor::from_vec(q, &[b, 1, e]));
+        let kv = Var::constant(Tensor::from_vec(kv, &[b, t, 2 * e]));
+        let (masks, p, seed) = self.attention_args(ctx, b, t, None);
+        let heads = attention_q_kv(&q, &kv, self.heads, masks, p, seed);
         self.out_proj.forward(&heads)
     }
 
@@ -330,5 +405,35 @@ mod tests {
             |v| mha(&v[1..]).forward_self(&Ctx::eval(), &v[0], None),
             &[&mem, &a, &b, &c, &d],
         );
+    }
+
+    #[test]
+    fn inference_paths_give_the_bits_of_the_recorded_ones() {
+        // Weights that want gradients take the recorded paths (a narrow of the packed
+        // weight, the full self-attention); under no_grad the same calls read the weight
+        // in place and `forward_self_last` computes one query row.
+        let vars: Vec<Var> = weights().into_iter().map(Var::param).collect();
+        let m = mha(&vars);
+        let ctx = Ctx::eval();
+        let x = Var::constant(Tensor::randn(&[3, 5, 4], 10));
+        let mem = Var::constant(Tensor::randn(&[3, 7, 4], 11));
+        let (cross, full) = (
+            m.forward_cross(&ctx, &x, &mem, None).value(),
+            m.forward_self(&ctx, &x, None).value(),
+        );
+        crate::autograd::clear_tape();
+        let (cross_ng, last) = crate::autograd::no_grad(|| {
+            let c = m.forward_cross(&ctx, &x, &mem, None).value();
+            (c, m.forward_self_last(&ctx, &x).value())
+        });
+        assert_eq!(cross.data(), cross_ng.data());
+        assert_eq!(last.shape(), &[3, 1, 4]);
+        for b in 0..3 {
+            assert_eq!(
+                &full.data()[(b * 5 + 4) * 4..(b * 5 + 5) * 4],
+                &last.data()[b * 4..(b + 1) * 4],
+                "batch entry {b}"
+            );
+        }
     }
 }
