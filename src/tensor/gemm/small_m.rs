@@ -5,7 +5,7 @@
 //! call. With few rows of A that packing is most of the work, because each weight is
 //! read, written packed, and read again for only M multiply-adds. Here only A (small)
 //! is packed, transposed into groups of 8 rows, and B's rows (a Linear weight
-//! `[out, in]`, contiguous in K) are read in place, once per group pair.
+//! `[out, in]`, contiguous in K) are read in place, once per block of up to 24 rows.
 //!
 //! Bits: every element is computed exactly as matrixmultiply's AVX2+FMA kernel does,
 //! so a row's result does not depend on how many rows share the call (nor on the
@@ -22,8 +22,8 @@ use rayon::prelude::*;
 const KC: usize = 256;
 /// Rows of A per register group (one 8-lane vector).
 const LANES: usize = 8;
-/// Rows of B (columns of C) per tile.
-const NR: usize = 6;
+/// Columns of C (rows of B) per tile: 3 × 4, 2 × 6 or 1 × 12 (see [`groups_for`]).
+const NR: usize = 12;
 
 /// Whether this CPU runs the kernel whose bits this path reproduces.
 pub(super) fn available() -> bool {
@@ -80,9 +80,31 @@ pub(super) fn gemm_small_m_nt(
     });
 }
 
+/// Groups of 8 rows for the next row block of `left` rows: up to three groups go
+/// through B together. With G groups a tile has `G · N` accumulators, and the tile
+/// width N is chosen so that they, the G loads of A and one broadcast of B fill the
+/// 16 vector registers: 3 × 4, 2 × 6, or 1 × 12 for the last few rows. Fewer than
+/// 12 accumulators would leave the FMA units waiting on each chain's latency (two
+/// units, four cycles each), and a block of rows that fits in one pass reads B once.
+fn groups_for(left: usize) -> usize {
+    left.div_ceil(LANES).min(3)
+}
+
+/// The tile width for `g` groups (see [`groups_for`]); each divides [`NR`].
+fn width_for(g: usize) -> usize {
+    match g {
+        3 => 3,
+        2 => 6,
+        _ => 12,
+    }
+}
+
 /// Columns `j0..j0+cols` of C. Safety: `c` points at `[M, ldc]` row-major storage
 /// that holds those columns, no one else writes them meanwhile, and the CPU has
 /// AVX2+FMA.
+///
+/// The columns go in tiles of [`NR`] = 12 (whose B rows stay in L1 while every row
+/// block of A passes over them); each row block cuts a tile into its own widths.
 #[allow(clippy::too_many_arguments)]
 unsafe fn columns(
     j0: usize,
@@ -97,19 +119,24 @@ unsafe fn columns(
 ) {
     let mut j = j0;
     while j < j0 + cols {
-        let nr = NR.min(j0 + cols - j);
+        let tile_cols = NR.min(j0 + cols - j);
         let mut i = 0;
         while i < m {
-            // Two groups (16 rows) per tile where they exist, else one.
-            let g = if m - i > LANES { 2 } else { 1 };
+            let g = groups_for(m - i);
             let rows = (g * LANES).min(m - i);
-            let ap = packed.as_ptr().add(i * k);
-            let bp = b.as_ptr().add(j * k);
-            let cp = c.get().add(i * ldc + j);
-            tile(g, nr, k, ap, bp, cp, ldc, rows, acc);
+            let width = width_for(g);
+            let mut jj = j;
+            while jj < j + tile_cols {
+                let nr = width.min(j + tile_cols - jj);
+                let ap = packed.as_ptr().add(i * k);
+                let bp = b.as_ptr().add(jj * k);
+                let cp = c.get().add(i * ldc + jj);
+                tile(g, nr, k, ap, bp, cp, ldc, rows, acc);
+                jj += nr;
+            }
             i += rows;
         }
-        j += nr;
+        j += tile_cols;
     }
 }
 
@@ -133,12 +160,21 @@ unsafe fn tile(
         }};
     }
     match (g, nr) {
+        (3, 3) => go!(3, 3),
+        (3, 2) => go!(3, 2),
+        (3, _) => go!(3, 1),
         (2, 6) => go!(2, 6),
         (2, 5) => go!(2, 5),
         (2, 4) => go!(2, 4),
         (2, 3) => go!(2, 3),
         (2, 2) => go!(2, 2),
         (2, _) => go!(2, 1),
+        (_, 12) => go!(1, 12),
+        (_, 11) => go!(1, 11),
+        (_, 10) => go!(1, 10),
+        (_, 9) => go!(1, 9),
+        (_, 8) => go!(1, 8),
+        (_, 7) => go!(1, 7),
         (_, 6) => go!(1, 6),
         (_, 5) => go!(1, 5),
         (_, 4) => go!(1, 4),
@@ -212,8 +248,8 @@ mod tests {
             eprintln!("small-M kernel not used on this CPU; skipping");
             return;
         }
-        for m in [1, 2, 7, 8, 9, 15, 16, 17, 33] {
-            for n in [1, 2, 5, 6, 7, 13] {
+        for m in [1, 2, 7, 8, 9, 15, 16, 17, 20, 24, 25, 33, 40, 64] {
+            for n in [1, 2, 4, 5, 6, 7, 11, 12, 13, 25] {
                 for k in [1, 7, 8, 9, 33, 257, 600] {
                     let mut rng = SeededRng::new((m * 100 + n * 10 + k) as u64);
                     let a = rng.normal_vec(m * k);
@@ -250,6 +286,10 @@ mod tests {
             (13, 1024, 70),
             (64, 700, 33),
             (3, 256, 8),
+            (24, 300, 29),
+            (40, 256, 50),
+            (17, 64, 13),
+            (6, 129, 23),
         ] {
             let mut rng = SeededRng::new((m + k + n) as u64);
             let a = rng.normal_vec(m * k);
