@@ -25,6 +25,7 @@
 
 pub mod gradcheck;
 pub mod ops;
+pub mod packed_weights;
 pub mod tape;
 
 pub use ops::attention::{

@@ -16,6 +16,7 @@
 use rayon::prelude::*;
 
 mod batched;
+pub mod packed_b;
 mod small_m;
 pub use batched::gemm_batched;
 

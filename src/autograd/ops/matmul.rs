@@ -168,21 +168,36 @@ impl Var {
             }
             None => y.resize(rows * out_f, 0.0),
         }
-        gemm(
-            rows,
-            in_f,
-            out_f,
-            xv.data(),
-            Transpose::N,
-            wv.data(),
-            Transpose::T,
-            &mut y,
-            bv.is_some(),
-        );
-        let y = Tensor::from_vec(y, &y_shape);
         let mut inputs = vec![self, w];
         inputs.extend(b);
-        if !crate::autograd::needs_grad(&inputs) {
+        let grad = crate::autograd::needs_grad(&inputs);
+        // Inference on a few rows reads a packed copy of the weight (same bits).
+        let packed = !grad
+            && crate::autograd::packed_weights::try_linear_rows(
+                rows,
+                xv.data(),
+                w,
+                &wv,
+                0,
+                out_f,
+                &mut y,
+                bv.is_some(),
+            );
+        if !packed {
+            gemm(
+                rows,
+                in_f,
+                out_f,
+                xv.data(),
+                Transpose::N,
+                wv.data(),
+                Transpose::T,
+                &mut y,
+                bv.is_some(),
+            );
+        }
+        let y = Tensor::from_vec(y, &y_shape);
+        if !grad {
             return Var::untracked(y);
         }
         let (nx, nw) = (self.requires_grad(), w.requires_grad());
