@@ -285,8 +285,9 @@ impl MotionVae {
         let frames = self.skel_embedding.forward(&concat(&[history, future], 1));
         let tokens = Var::constant(Tensor::zeros(&[b, 2, c])).add(&self.global_motion_token);
         let x = self.encoder_pe.forward(&concat(&[&tokens, &frames], 1));
-        let y = self.encoder.forward(ctx, &x, None);
-        let dist = self.encoder_latent_proj.forward(&y.narrow(1, 0, 2));
+        // Only the two distribution tokens are read.
+        let y = self.encoder.forward_rows(ctx, &x, None, 0, 2);
+        let dist = self.encoder_latent_proj.forward(&y);
         let dz = self.config.latent_dim;
         let mu = dist.narrow(1, 0, 1).reshape(&[b, dz]);
         let logvar = dist
@@ -327,8 +328,9 @@ impl MotionVae {
         let hist = self.skel_embedding.forward(history);
         let queries = Var::constant(Tensor::zeros(&[b, K, c]));
         let x = self.decoder_pe.forward(&concat(&[&zt, &hist, &queries], 1));
-        let y = self.decoder.forward(ctx, &x, None);
-        self.final_layer.forward(&y.narrow(1, 1 + H, K))
+        // Only the K query tokens are read.
+        let y = self.decoder.forward_rows(ctx, &x, None, 1 + H, K);
+        self.final_layer.forward(&y)
     }
 
     /// Normalises rows of width W in place.

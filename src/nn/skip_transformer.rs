@@ -100,6 +100,50 @@ impl SkipTransformer {
         }
         self.norm.forward(&x)
     }
+
+    /// Rows `start..start + len` of [`SkipTransformer::forward`] (`[B, len, C]`), for a
+    /// caller that reads only those tokens: the last layer runs
+    /// [`TransformerEncoderLayer::forward_rows`] (every earlier layer's output is
+    /// attended to by the next, so all tokens go through them), and the final norm
+    /// runs on the kept rows. The same bits as the full stack's rows without dropout.
+    pub fn forward_rows(
+        &self,
+        ctx: &Ctx,
+        x: &Var,
+        key_padding: Option<&[bool]>,
+        start: usize,
+        len: usize,
+    ) -> Var {
+        let n = self.output_blocks.len();
+        let mut x = x.clone();
+        let mut skips = Vec::with_capacity(self.input_blocks.len());
+        for block in &self.input_blocks {
+            x = block.forward(ctx, &x, key_padding);
+            skips.push(x.clone());
+        }
+        if n == 0 {
+            let y = self
+                .middle_block
+                .forward_rows(ctx, &x, key_padding, start, len);
+            return self.norm.forward(&y);
+        }
+        x = self.middle_block.forward(ctx, &x, key_padding);
+        for (i, (block, linear)) in self
+            .output_blocks
+            .iter()
+            .zip(&self.linear_blocks)
+            .enumerate()
+        {
+            let skip = skips.pop().expect("one skip per output block");
+            x = linear.forward(&concat(&[&x, &skip], 2));
+            x = if i + 1 == n {
+                block.forward_rows(ctx, &x, key_padding, start, len)
+            } else {
+                block.forward(ctx, &x, key_padding)
+            };
+        }
+        self.norm.forward(&x)
+    }
 }
 
 impl Module for SkipTransformer {
@@ -208,5 +252,23 @@ mod tests {
             |v| s.forward(&Ctx::eval(), &v[0], Some(&mask)),
             &[&x],
         );
+    }
+
+    #[test]
+    fn forward_rows_gives_the_rows_of_the_whole_stack() {
+        let mask = [
+            false, true, false, false, false, false, false, true, false, false, false, false,
+        ];
+        for layers in [1, 3, 5] {
+            let s = SkipTransformer::new(layer(), layers, &mut SeededRng::new(6));
+            let x = Var::constant(Tensor::randn(&[2, 6, 4], 7));
+            let full = s.forward(&Ctx::eval(), &x, Some(&mask)).value();
+            let part = s.forward_rows(&Ctx::eval(), &x, Some(&mask), 2, 3).value();
+            assert_eq!(part.shape(), &[2, 3, 4]);
+            for b in 0..2 {
+                let want = &full.data()[(b * 6 + 2) * 4..(b * 6 + 5) * 4];
+                assert_eq!(want, &part.data()[b * 12..(b + 1) * 12], "{layers} layers");
+            }
+        }
     }
 }

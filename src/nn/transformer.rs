@@ -115,6 +115,40 @@ impl TransformerEncoderLayer {
         }
     }
 
+    /// Rows `start..start + len` of [`TransformerEncoderLayer::forward`] on `x`
+    /// `[B, T, C]`, giving `[B, len, C]`, for a caller that reads only those tokens (the
+    /// last layer of a stack whose output is read at a few positions). The attention's
+    /// keys and values come from every token; its queries, the residuals, the norms and
+    /// the feed-forward run on the kept rows alone. Each of those is computed row by row
+    /// by the same kernels, so without dropout the result has the bits of the full
+    /// layer's rows (`forward_rows_gives_the_rows_of_forward`); in training the dropout
+    /// masks are drawn over the kept rows only.
+    pub fn forward_rows(
+        &self,
+        ctx: &Ctx,
+        x: &Var,
+        key_padding: Option<&[bool]>,
+        start: usize,
+        len: usize,
+    ) -> Var {
+        let d = &self.dropout;
+        let rows = x.narrow(1, start, len);
+        if self.norm_first {
+            let n = self.norm1.forward(x);
+            let sa = self
+                .self_attn
+                .forward_cross(ctx, &n.narrow(1, start, len), &n, key_padding);
+            let x = rows.add(&d.forward(ctx, &sa));
+            let ff = self.feed_forward(ctx, &self.norm2.forward(&x));
+            x.add(&d.forward(ctx, &ff))
+        } else {
+            let sa = self.self_attn.forward_cross(ctx, &rows, x, key_padding);
+            let x = self.norm1.forward(&rows.add(&d.forward(ctx, &sa)));
+            let ff = self.feed_forward(ctx, &x);
+            self.norm2.forward(&x.add(&d.forward(ctx, &ff)))
+        }
+    }
+
     /// Every `[out, in]` weight of the layer (the ones DART re-initialises
     /// Xavier-uniform: parameters with more than one axis).
     pub fn matrices(&self) -> [&Var; 4] {
@@ -219,5 +253,32 @@ mod tests {
         let t2 = layer.forward(&Ctx::train(9), &x, None).value();
         assert_eq!(*t1, *t2);
         assert_ne!(*t1, *e);
+    }
+
+    #[test]
+    fn forward_rows_gives_the_rows_of_forward() {
+        let mask = [
+            false, false, true, false, false, false, false, true, false, false,
+        ];
+        for norm_first in [false, true] {
+            let mut c = cfg(norm_first, Activation::Gelu);
+            c.d_model = 8;
+            c.ff = 16;
+            let layer = TransformerEncoderLayer::new(c, &mut SeededRng::new(5));
+            let x = Var::constant(Tensor::randn(&[2, 5, 8], 6));
+            let full = layer.forward(&Ctx::eval(), &x, Some(&mask)).value();
+            let part = layer
+                .forward_rows(&Ctx::eval(), &x, Some(&mask), 1, 3)
+                .value();
+            assert_eq!(part.shape(), &[2, 3, 8]);
+            for b in 0..2 {
+                let want = &full.data()[(b * 5 + 1) * 8..(b * 5 + 4) * 8];
+                assert_eq!(
+                    want,
+                    &part.data()[b * 24..(b + 1) * 24],
+                    "norm_first {norm_first}"
+                );
+            }
+        }
     }
 }
