@@ -30,7 +30,8 @@ pub const NR: usize = 16;
 const MR: usize = 6;
 
 /// A weight `W` `[N, K]` (row-major, a Linear's `[out, in]`) in panels of [`NR`]
-/// output columns, k-major within a panel, zero past column N.
+/// output columns, k-major within a panel, zero past column N, laid out block of k by
+/// block of k ([`KC`] values each).
 pub struct PackedWeight {
     n: usize,
     k: usize,
@@ -48,14 +49,30 @@ impl PackedWeight {
         );
         let np = n.div_ceil(NR);
         let mut panels = vec![0.0f32; np * k * NR];
+        let pw = PackedWeight {
+            n,
+            k,
+            panels: Vec::new(),
+        };
         for (j, row) in w.chunks_exact(k.max(1)).enumerate().take(n) {
             let (pj, l) = (j / NR, j % NR);
-            let dst = &mut panels[pj * k * NR..(pj + 1) * k * NR];
-            for (p, &v) in row.iter().enumerate() {
-                dst[p * NR + l] = v;
+            for (q0, block) in row.chunks(KC).enumerate().map(|(b, r)| (b * KC, r)) {
+                let at = pw.offset(pj, q0);
+                for (p, &v) in block.iter().enumerate() {
+                    panels[at + p * NR + l] = v;
+                }
             }
         }
-        PackedWeight { n, k, panels }
+        PackedWeight { panels, ..pw }
+    }
+
+    /// Where panel `pj`'s k block starting at `q0` begins. The k blocks are outermost,
+    /// so one block of every panel lies in one run of memory that a product reads front
+    /// to back (the hardware prefetcher follows it): `[k block][panel][p][16]`.
+    fn offset(&self, pj: usize, q0: usize) -> usize {
+        let np = self.n.div_ceil(NR);
+        let kc = KC.min(self.k - q0);
+        q0 * np * NR + pj * kc * NR
     }
 
     /// Output columns N.
@@ -132,8 +149,8 @@ pub fn gemm_packed_nt(
 }
 
 /// Columns `c0..c0+cols` of C (`ldc` wide) from panels `panel0..` of `w`. The k blocks
-/// go outermost, so a panel's block (16·256 values, 16 KiB) stays in L1 while every row
-/// tile passes over it. Safety: C holds those columns of `m` rows, nobody else writes
+/// go outermost, as in the packed layout, and a panel's block (16·256 values, 16 KiB)
+/// stays in L1 while every row tile passes over it. Safety: C holds those columns of `m` rows, nobody else writes
 /// them meanwhile, and the CPU has AVX2+FMA.
 #[allow(clippy::too_many_arguments)]
 unsafe fn run(
@@ -156,7 +173,7 @@ unsafe fn run(
         let kc = KC.min(k - q0);
         let first = q0 == 0 && !acc;
         for pj in 0..cols.div_ceil(NR) {
-            let panel = w.panels.as_ptr().add(((panel0 + pj) * k + q0) * NR);
+            let panel = w.panels.as_ptr().add(w.offset(panel0 + pj, q0));
             let width = NR.min(cols - pj * NR);
             let mut i = 0;
             while i < m {
