@@ -138,9 +138,9 @@ fn run() {
     );
     println!(
         "| layout | M,K,N | ours wall | ours cpu | % of 409 (wall) | % of this peak (cpu) | \
-         matrixmultiply 1 thread (cpu) | ref. matrixmultiply+rayon | ref. MKL |"
+         matrixmultiply+split (cpu) | matrixmultiply 1 thread (cpu) | ref. matrixmultiply+rayon | ref. MKL |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|");
     for (tb, m, k, n, mm_ref, mkl) in SHAPES {
         let mut rng = SeededRng::new(1);
         let a = rng.normal_vec(m * k);
@@ -149,6 +149,26 @@ fn run() {
         let gflop = 2.0 * (m * k * n) as f64 / 1e9;
         let (wall, cpu) = median_secs(|| {
             gemm(m, k, n, &a, Transpose::N, black_box(&b), tb, &mut c, false);
+            black_box(&c);
+        });
+        // The same split with matrixmultiply in place of the packed kernel.
+        let mm_split = Split {
+            packed: false,
+            ..Split::DEFAULT
+        };
+        let (_, mm_cpu) = median_secs(|| {
+            gemm_with(
+                &mm_split,
+                m,
+                k,
+                n,
+                &a,
+                Transpose::N,
+                black_box(&b),
+                tb,
+                &mut c,
+                false,
+            );
             black_box(&c);
         });
         let (rsb, csb) = match tb {
@@ -180,9 +200,10 @@ fn run() {
         let g_wall = gflop / wall;
         let g_cpu = gflop / cpu * threads as f64;
         println!(
-            "| N{tb:?} | {m},{k},{n} | {g_wall:.0} | {g_cpu:.0} | {:.0}% | {:.0}% | {:.0} | {mm_ref:.0} | {mkl} |",
+            "| N{tb:?} | {m},{k},{n} | {g_wall:.0} | {g_cpu:.0} | {:.0}% | {:.0}% | {:.0} | {:.0} | {mm_ref:.0} | {mkl} |",
             100.0 * g_wall / REFERENCE_PEAK,
             100.0 * g_cpu / peak,
+            gflop / mm_cpu * threads as f64,
             gflop / single_cpu,
         );
     }

@@ -16,6 +16,7 @@
 use rayon::prelude::*;
 
 mod batched;
+mod packed;
 mod small_m;
 pub use batched::gemm_batched;
 
@@ -63,6 +64,9 @@ pub struct Split {
     /// for the kernel of `small_m.rs`, which does not pack B and gives the same bits
     /// (0 turns it off).
     pub small_m: usize,
+    /// Use the 6×16 kernel of `packed.rs` instead of matrixmultiply where it gives
+    /// the same bits (AVX2+FMA without AVX-512); `false` keeps matrixmultiply.
+    pub packed: bool,
 }
 
 impl Split {
@@ -74,6 +78,7 @@ impl Split {
         min_band: 16,
         longer_side: true,
         small_m: 64,
+        packed: true,
     };
 
     /// Band size for cutting `len` rows (or columns) over `threads`, or `None`
@@ -141,11 +146,14 @@ pub fn gemm_with(
     }
     let (rsa, csa) = operand_strides(m, k, ta);
     let (rsb, csb) = operand_strides(k, n, tb);
-    let beta = if accumulate { 1.0 } else { 0.0 };
+    let mode = Mode {
+        accumulate,
+        packed: split.packed && small_m::available(),
+    };
     let c = &mut c[..m * n];
     if threads <= 1 || m * n * k < split.min_macs {
         // SAFETY: the strides describe exactly the lengths checked above.
-        unsafe { block(m, k, n, a, rsa, csa, b, rsb, csb, beta, c.as_mut_ptr(), n) };
+        unsafe { block(m, k, n, a, rsa, csa, b, rsb, csb, mode, c.as_mut_ptr(), n) };
         return;
     }
     let by_rows = split.band(m, threads);
@@ -154,15 +162,15 @@ pub fn gemm_with(
     match (by_rows, by_cols) {
         (Some(rows_per), _) if !cols_first => {
             // SAFETY: as documented on the function.
-            unsafe { row_bands(rows_per, m, k, n, a, rsa, csa, b, rsb, csb, beta, c) }
+            unsafe { row_bands(rows_per, m, k, n, a, rsa, csa, b, rsb, csb, mode, c) }
         }
         (_, Some(cols_per)) => {
             // SAFETY: as documented on the function.
-            unsafe { col_bands(cols_per, m, k, n, a, rsa, csa, b, rsb, csb, beta, c) }
+            unsafe { col_bands(cols_per, m, k, n, a, rsa, csa, b, rsb, csb, mode, c) }
         }
         _ => {
             // SAFETY: as in the single-call case above.
-            unsafe { block(m, k, n, a, rsa, csa, b, rsb, csb, beta, c.as_mut_ptr(), n) }
+            unsafe { block(m, k, n, a, rsa, csa, b, rsb, csb, mode, c.as_mut_ptr(), n) }
         }
     }
 }
@@ -182,7 +190,7 @@ unsafe fn row_bands(
     b: &[f32],
     rsb: isize,
     csb: isize,
-    beta: f32,
+    mode: Mode,
     c: &mut [f32],
 ) {
     debug_assert_eq!(c.len(), m * n);
@@ -203,7 +211,7 @@ unsafe fn row_bands(
                     b,
                     rsb,
                     csb,
-                    beta,
+                    mode,
                     c_band.as_mut_ptr(),
                     n,
                 )
@@ -226,7 +234,7 @@ unsafe fn col_bands(
     b: &[f32],
     rsb: isize,
     csb: isize,
-    beta: f32,
+    mode: Mode,
     c: &mut [f32],
 ) {
     debug_assert_eq!(c.len(), m * n);
@@ -248,7 +256,7 @@ unsafe fn col_bands(
                 &b[b_off..],
                 rsb,
                 csb,
-                beta,
+                mode,
                 c_ptr.get().add(c0),
                 n,
             )
@@ -267,7 +275,18 @@ impl SendPtr {
     }
 }
 
-/// One matrixmultiply call on a block; C is row-major with row stride `ldc`.
+/// How [`block`] computes: whether it adds to C, and whether with the kernel of
+/// `packed.rs` rather than matrixmultiply (same bits either way).
+#[derive(Clone, Copy)]
+struct Mode {
+    accumulate: bool,
+    packed: bool,
+}
+
+/// One kernel call on a block; C is row-major with row stride `ldc`. Safety: the
+/// strides describe `a` and `b` for the logical `[M, K]` and `[K, N]` operands,
+/// `c` holds `[M, ldc]` and no one else writes this block meanwhile; `mode.packed`
+/// only where `small_m::available()`.
 #[allow(clippy::too_many_arguments)]
 unsafe fn block(
     m: usize,
@@ -279,10 +298,26 @@ unsafe fn block(
     b: &[f32],
     rsb: isize,
     csb: isize,
-    beta: f32,
+    mode: Mode,
     c: *mut f32,
     ldc: usize,
 ) {
+    if mode.packed {
+        let a = packed::Operand {
+            ptr: a.as_ptr(),
+            rs: rsa,
+            cs: csa,
+        };
+        let b = packed::Operand {
+            ptr: b.as_ptr(),
+            rs: rsb,
+            cs: csb,
+        };
+        // SAFETY: as documented on the function; m, k, n > 0 (checked by gemm_with).
+        unsafe { packed::gemm_packed(m, k, n, a, b, mode.accumulate, c, ldc) };
+        return;
+    }
+    let beta = if mode.accumulate { 1.0 } else { 0.0 };
     matrixmultiply::sgemm(
         m,
         k,
@@ -451,6 +486,7 @@ mod tests {
                     min_band: 8,
                     longer_side: false,
                     small_m: Split::DEFAULT.small_m,
+                    packed: Split::DEFAULT.packed,
                 };
                 assert_eq!(one, run(3, fine), "{m}x{n} {ta:?}{tb:?} fine bands");
             }

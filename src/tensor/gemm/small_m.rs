@@ -242,6 +242,7 @@ mod tests {
         }
         let mm = Split {
             small_m: 0,
+            packed: false,
             ..Split::DEFAULT
         };
         for (m, k, n) in [

@@ -1,0 +1,644 @@
+//! `C[M,N] (+)= op(A)·op(B)` for large operands: a packed AVX2+FMA GEMM with a
+//! 6×16 micro-kernel, giving the same bits as matrixmultiply's 8×8 kernel.
+//!
+//! Why: matrixmultiply's AVX2 micro-kernel keeps an 8×8 tile of C in 8 registers
+//! and spends a permute per FMA pair, which caps it near 80 % of the FMA peak. A
+//! 6×16 tile (the BLIS/MKL shape) keeps 12 accumulators, and each step of k costs 2
+//! vector loads of B and 6 broadcasts of A for 12 FMAs, enough to hide the FMA
+//! latency on both pipes.
+//!
+//! Blocking (BLIS's loop order): C is cut into [`NC`]-column slabs; for each slab,
+//! k is cut into blocks of [`KC`] = 256; for each k block the slab of B is packed
+//! once into 16-column panels (`[kc][16]`, zero past the last column, one panel is
+//! 16 KiB and stays in L1 while it is used), then M is cut into [`MC`]-row blocks
+//! whose A is packed into 6-row panels (`[kc][6]`, zero past the last row, the
+//! whole block sits in L2), and the micro-kernel runs every 6×16 tile of the
+//! block, B panel outer so that one B panel meets every A panel of the block.
+//! Packing absorbs the four transpose layouts, so one kernel serves them all.
+//!
+//! Bits: matrixmultiply (AVX2+FMA, no AVX-512) computes every element of C the same
+//! way whatever its place in the tile: within each block of 256 values of k (in
+//! increasing order, from k = 0), one fused multiply-add chain in increasing k
+//! starting from +0; then the first block is written as `ab + 0` (its epilogue is
+//! `fma(α=1, ab, β·c)` with `β·c` replaced by +0 when β = 0) or `c + ab` when
+//! accumulating, and each later block (β = 1) adds `c + ab`. Its edge tiles (rows
+//! past the last multiple of 8 of the call's M, or columns past that of N) go
+//! through a buffer and are written `c + (ab + 0)` instead, which differs from
+//! `c + ab` only when both are -0; this kernel reproduces that too. The k blocks are
+//! the same 256-blocks in the same order, each element's FMA chain is the same
+//! (the product is commutative and fused, so broadcasting A instead of B changes
+//! nothing), and the zero padding only feeds lanes that are never stored. Only NaN
+//! payloads may differ (which NaN operand propagates). The path is used only where
+//! matrixmultiply runs that kernel (AVX2+FMA without AVX-512, as
+//! [`super::small_m`]); `packed_matches_matrixmultiply_bit_for_bit` checks it.
+
+use std::cell::RefCell;
+
+/// matrixmultiply's k-block for f32 (`archparam::S_KC`); the bits depend on it.
+const KC: usize = 256;
+/// Rows of C per micro-tile (one broadcast of A each).
+const MR: usize = 6;
+/// Columns of C per micro-tile (two 8-lane vectors).
+const NR: usize = 16;
+/// Rows of A packed per block: `MC·KC·4` bytes = 144 KiB, in L2 with room for C.
+const MC: usize = 144;
+/// Columns of B packed per slab: `KC·NC·4` bytes = 4 MiB, in L3.
+const NC: usize = 4096;
+/// Alignment of the packing buffers: one cache line, so a 16-float row of a B panel
+/// never straddles two lines.
+const ALIGN_FLOATS: usize = 16;
+
+/// Operand description: base pointer and the strides of the logical matrix.
+#[derive(Clone, Copy)]
+pub(super) struct Operand {
+    /// The logical element (0, 0).
+    pub ptr: *const f32,
+    /// Step between logical rows.
+    pub rs: isize,
+    /// Step between logical columns.
+    pub cs: isize,
+}
+
+thread_local! {
+    /// Packing buffers reused across calls on this thread: fresh ones of a few MiB
+    /// would be page-faulted in on every call.
+    static BUFFERS: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+}
+
+/// `C[M,N] = A·B` (or `C += A·B` when `accumulate`) for logical `A[M,K]` and
+/// `B[K,N]`; C is row-major with row stride `ldc`. `m, k, n > 0`.
+///
+/// Safety: the operands must be valid for their strides over `[M,K]` and `[K,N]`,
+/// `c` for `[M, ldc]` with `n <= ldc`, nothing else may write C meanwhile, and
+/// the CPU must have AVX2 and FMA ([`super::small_m::available`]).
+#[allow(clippy::too_many_arguments)]
+pub(super) unsafe fn gemm_packed(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: Operand,
+    b: Operand,
+    accumulate: bool,
+    c: *mut f32,
+    ldc: usize,
+) {
+    debug_assert!(m > 0 && k > 0 && n > 0 && n <= ldc);
+    let kc_max = KC.min(k);
+    let a_len = MC.min(m).div_ceil(MR) * MR * kc_max;
+    let b_len = NC.min(n).div_ceil(NR) * NR * kc_max;
+    let need = a_len + b_len + 2 * ALIGN_FLOATS;
+    let run = |buf: &mut Vec<f32>| {
+        if buf.len() < need {
+            buf.resize(need, 0.0);
+        }
+        let base = buf.as_mut_ptr();
+        let ap = base.add(base.align_offset(ALIGN_FLOATS * 4));
+        let bp = ap.add((a_len).div_ceil(ALIGN_FLOATS) * ALIGN_FLOATS);
+        // SAFETY: the buffers hold a_len and b_len floats after alignment; the
+        // caller's guarantees cover the operands and C.
+        unsafe { blocked(m, k, n, a, b, accumulate, c, ldc, ap, bp) };
+    };
+    // The buffer is only borrowed here, and `blocked` calls nothing that could
+    // come back; a failed borrow (never expected) just gets a fresh buffer.
+    BUFFERS.with(|cell| match cell.try_borrow_mut() {
+        Ok(mut buf) => run(&mut buf),
+        Err(_) => run(&mut Vec::new()),
+    });
+}
+
+/// The loops around the micro-kernel; `ap` and `bp` are the packing buffers.
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn blocked(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: Operand,
+    b: Operand,
+    accumulate: bool,
+    c: *mut f32,
+    ldc: usize,
+    ap: *mut f32,
+    bp: *mut f32,
+) {
+    // matrixmultiply's edge tiles start at the last multiple of its 8×8 tile.
+    let (m8, n8) = (m / 8 * 8, n / 8 * 8);
+    let mut jc = 0;
+    while jc < n {
+        let nc = NC.min(n - jc);
+        let mut pc = 0;
+        while pc < k {
+            let kc = KC.min(k - pc);
+            let src = b.ptr.offset(pc as isize * b.rs + jc as isize * b.cs);
+            pack_block::<NR>(bp, src, b.cs, b.rs, nc, kc);
+            let store = pc == 0 && !accumulate;
+            let mut ic = 0;
+            while ic < m {
+                let mc = MC.min(m - ic);
+                let src = a.ptr.offset(ic as isize * a.rs + pc as isize * a.cs);
+                pack_block::<MR>(ap, src, a.rs, a.cs, mc, kc);
+                for (jp, j0) in (jc..jc + nc).step_by(NR).enumerate() {
+                    for (ip, i0) in (ic..ic + mc).step_by(MR).enumerate() {
+                        let edge = Edge {
+                            rows: MR.min(m - i0),
+                            cols: NR.min(n - j0),
+                            full_rows: m8.saturating_sub(i0),
+                            full_cols: n8.saturating_sub(j0),
+                        };
+                        tile(
+                            kc,
+                            ap.add(ip * kc * MR),
+                            bp.add(jp * kc * NR),
+                            c.add(i0 * ldc + j0),
+                            ldc,
+                            store,
+                            &edge,
+                        );
+                    }
+                }
+                ic += mc;
+            }
+            pc += kc;
+        }
+        jc += nc;
+    }
+}
+
+/// Packs `len` lines of `kc` values into consecutive panels of `W` lines
+/// (`dst[panel][kc][W]`, zero past the last line): line `w` starts at `src + w·sw`
+/// and steps by `sk` along k. Safety: as for [`pack`], over all the panels.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn pack_block<const W: usize>(
+    dst: *mut f32,
+    src: *const f32,
+    sw: isize,
+    sk: isize,
+    len: usize,
+    kc: usize,
+) {
+    let full = len / W;
+    if sw == 1 && full > 1 {
+        // Lines are contiguous (B not transposed, or Aᵀ): walk each k row of the
+        // source once, across all panels. Panel by panel would read W floats from
+        // every row 4 KiB apart at 1024 columns, a stride the prefetchers miss.
+        for q in 0..kc {
+            let row = src.offset(q as isize * sk);
+            for p in 0..full {
+                let from = &*(row.add(p * W) as *const [f32; W]);
+                *(dst.add(p * kc * W + q * W) as *mut [f32; W]) = *from;
+            }
+        }
+        if len > full * W {
+            let line0 = full * W;
+            pack::<W>(
+                dst.add(full * kc * W),
+                src.add(line0),
+                sw,
+                sk,
+                len - line0,
+                kc,
+            );
+        }
+        return;
+    }
+    for (p, w0) in (0..len).step_by(W).enumerate() {
+        let from = src.offset(w0 as isize * sw);
+        pack::<W>(dst.add(p * kc * W), from, sw, sk, W.min(len - w0), kc);
+    }
+}
+
+/// Packs `valid` (≤ `W`) lines of `kc` values into `dst[kc][W]`, zero past `valid`:
+/// `dst[q·W + w] = src[w·sw + q·sk]`. Safety: `src` is valid for those offsets and
+/// `dst` for `kc·W` floats; AVX2+FMA.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn pack<const W: usize>(
+    dst: *mut f32,
+    src: *const f32,
+    sw: isize,
+    sk: isize,
+    valid: usize,
+    kc: usize,
+) {
+    if valid < W {
+        std::ptr::write_bytes(dst, 0, kc * W);
+    }
+    if sw == 1 && valid == W {
+        // Lines are contiguous (B not transposed, or Aᵀ): one fixed-size row copy
+        // per k, which compiles to a few vector moves rather than a memcpy call.
+        for q in 0..kc {
+            let row = &*(src.offset(q as isize * sk) as *const [f32; W]);
+            *(dst.add(q * W) as *mut [f32; W]) = *row;
+        }
+    } else if sw == 1 {
+        for q in 0..kc {
+            std::ptr::copy_nonoverlapping(src.offset(q as isize * sk), dst.add(q * W), valid);
+        }
+    } else if sk == 1 {
+        // Each line runs along k (A not transposed, or Bᵀ): transpose 8×8 blocks in
+        // registers; element by element this took a sixth of the time at 1024³.
+        let k8 = kc / 8 * 8;
+        for g in (0..valid).step_by(8) {
+            let lines = 8.min(valid - g);
+            let width = 8.min(W - g);
+            for q0 in (0..k8).step_by(8) {
+                let t = transposed8(src.offset(g as isize * sw).add(q0), sw, lines);
+                for (q, v) in t.iter().enumerate() {
+                    store_first(dst.add((q0 + q) * W + g), *v, width);
+                }
+            }
+        }
+        for w in 0..valid {
+            let line = src.offset(w as isize * sw);
+            for q in k8..kc {
+                *dst.add(q * W + w) = *line.add(q);
+            }
+        }
+    } else {
+        for w in 0..valid {
+            let line = src.offset(w as isize * sw);
+            for q in 0..kc {
+                *dst.add(q * W + w) = *line.offset(q as isize * sk);
+            }
+        }
+    }
+}
+
+/// The 8×8 block whose row `l < lines` is `src[l·stride ..][..8]` (zero rows past
+/// `lines`), transposed: vector `q` holds element `q` of every row. Safety: those
+/// rows are readable; AVX2.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn transposed8(
+    src: *const f32,
+    stride: isize,
+    lines: usize,
+) -> [std::arch::x86_64::__m256; 8] {
+    use std::arch::x86_64::*;
+    let mut r = [_mm256_setzero_ps(); 8];
+    for (l, v) in r.iter_mut().enumerate().take(lines) {
+        *v = _mm256_loadu_ps(src.offset(l as isize * stride));
+    }
+    // Pairs of rows interleaved, then quadruples, then the 128-bit halves swapped.
+    let t0 = _mm256_unpacklo_ps(r[0], r[1]);
+    let t1 = _mm256_unpackhi_ps(r[0], r[1]);
+    let t2 = _mm256_unpacklo_ps(r[2], r[3]);
+    let t3 = _mm256_unpackhi_ps(r[2], r[3]);
+    let t4 = _mm256_unpacklo_ps(r[4], r[5]);
+    let t5 = _mm256_unpackhi_ps(r[4], r[5]);
+    let t6 = _mm256_unpacklo_ps(r[6], r[7]);
+    let t7 = _mm256_unpackhi_ps(r[6], r[7]);
+    let u0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+    let u1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+    let u2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+    let u3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+    let u4 = _mm256_shuffle_ps::<0x44>(t4, t6);
+    let u5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
+    let u6 = _mm256_shuffle_ps::<0x44>(t5, t7);
+    let u7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+    [
+        _mm256_permute2f128_ps::<0x20>(u0, u4),
+        _mm256_permute2f128_ps::<0x20>(u1, u5),
+        _mm256_permute2f128_ps::<0x20>(u2, u6),
+        _mm256_permute2f128_ps::<0x20>(u3, u7),
+        _mm256_permute2f128_ps::<0x31>(u0, u4),
+        _mm256_permute2f128_ps::<0x31>(u1, u5),
+        _mm256_permute2f128_ps::<0x31>(u2, u6),
+        _mm256_permute2f128_ps::<0x31>(u3, u7),
+    ]
+}
+
+/// Stores the first `width` (1..=8) lanes of `v` at `dst`. Safety: `dst` is valid
+/// for `width` floats; AVX2.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn store_first(dst: *mut f32, v: std::arch::x86_64::__m256, width: usize) {
+    use std::arch::x86_64::*;
+    if width == 8 {
+        _mm256_storeu_ps(dst, v);
+    } else {
+        let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+        let mask = _mm256_cmpgt_epi32(_mm256_set1_epi32(width as i32), lane);
+        _mm256_maskstore_ps(dst, mask, v);
+    }
+}
+
+/// Where a tile meets the edge of C and of matrixmultiply's full 8×8 tiles, counted
+/// from the tile's first row and column.
+struct Edge {
+    /// Rows of the tile inside C (≤ [`MR`]).
+    rows: usize,
+    /// Columns of the tile inside C (≤ [`NR`]).
+    cols: usize,
+    /// Rows from the tile's first on which matrixmultiply's tile is still full.
+    full_rows: usize,
+    /// Columns likewise.
+    full_cols: usize,
+}
+
+/// One 6×16 tile: `kc` steps of k over a packed A panel (`[kc][6]`) and B panel
+/// (`[kc][16]`, 64-byte aligned), then written to C at `c` (row stride `ldc`):
+/// stored as `ab + 0` when `store`, else added.
+///
+/// Safety: the panels hold `kc` steps, `c` is valid for the tile's `edge.rows ×
+/// edge.cols` part, and the CPU has AVX2 and FMA.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+// The accumulators are indexed [row][half] inside the k loop, with the B loads
+// hoisted out of the row loop; iterators would hide that.
+#[allow(clippy::needless_range_loop)]
+unsafe fn tile(
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    store: bool,
+    edge: &Edge,
+) {
+    use std::arch::x86_64::*;
+    // C is touched once per k block, long after its lines left the cache; asking
+    // for them now overlaps the misses with the FMAs instead of stalling the stores.
+    // A 16-float row may straddle two lines.
+    for r in 0..edge.rows {
+        let row = c.wrapping_add(r * ldc);
+        _mm_prefetch::<_MM_HINT_T0>(row as *const i8);
+        _mm_prefetch::<_MM_HINT_T0>(row.wrapping_add(NR - 1) as *const i8);
+    }
+    let mut s = [[_mm256_setzero_ps(); 2]; MR];
+    for q in 0..kc {
+        let b0 = _mm256_load_ps(b.add(q * NR));
+        let b1 = _mm256_load_ps(b.add(q * NR + 8));
+        for r in 0..MR {
+            let av = _mm256_broadcast_ss(&*a.add(q * MR + r));
+            s[r][0] = _mm256_fmadd_ps(av, b0, s[r][0]);
+            s[r][1] = _mm256_fmadd_ps(av, b1, s[r][1]);
+        }
+    }
+    let inside = edge.rows == MR && edge.cols == NR;
+    // Adding goes through the scalar path where matrixmultiply's edge tiles are.
+    let plain = store || (edge.full_rows >= MR && edge.full_cols >= NR);
+    if inside && plain {
+        let zero = _mm256_setzero_ps();
+        for (r, row) in s.iter().enumerate() {
+            for (h, v) in row.iter().enumerate() {
+                let cp = c.add(r * ldc + h * 8);
+                let out = if store {
+                    _mm256_add_ps(*v, zero)
+                } else {
+                    _mm256_add_ps(_mm256_loadu_ps(cp), *v)
+                };
+                _mm256_storeu_ps(cp, out);
+            }
+        }
+        return;
+    }
+    let mut buf = [[0.0f32; NR]; MR];
+    for (r, row) in s.iter().enumerate() {
+        _mm256_storeu_ps(buf[r].as_mut_ptr(), row[0]);
+        _mm256_storeu_ps(buf[r].as_mut_ptr().add(8), row[1]);
+    }
+    for (r, vals) in buf.iter().enumerate().take(edge.rows) {
+        for (j, &x) in vals.iter().enumerate().take(edge.cols) {
+            let cp = c.add(r * ldc + j);
+            *cp = if store {
+                x + 0.0
+            } else if r >= edge.full_rows || j >= edge.full_cols {
+                *cp + (x + 0.0)
+            } else {
+                *cp + x
+            };
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::tensor::gemm::small_m::available;
+    use crate::tensor::gemm::test_util::{bits, pool};
+    use crate::tensor::gemm::{gemm_naive, gemm_with, operand_strides, Split, Transpose};
+    use crate::tensor::SeededRng;
+
+    const LAYOUTS: [(Transpose, Transpose); 4] = [
+        (Transpose::N, Transpose::N),
+        (Transpose::N, Transpose::T),
+        (Transpose::T, Transpose::N),
+        (Transpose::T, Transpose::T),
+    ];
+
+    /// One direct call of the packed kernel on the whole of C.
+    #[allow(clippy::too_many_arguments)]
+    fn packed(
+        m: usize,
+        k: usize,
+        n: usize,
+        a: &[f32],
+        ta: Transpose,
+        b: &[f32],
+        tb: Transpose,
+        c: &mut [f32],
+        acc: bool,
+    ) {
+        let (rsa, csa) = operand_strides(m, k, ta);
+        let (rsb, csb) = operand_strides(k, n, tb);
+        let a = Operand {
+            ptr: a.as_ptr(),
+            rs: rsa,
+            cs: csa,
+        };
+        let b = Operand {
+            ptr: b.as_ptr(),
+            rs: rsb,
+            cs: csb,
+        };
+        // SAFETY: the strides describe the buffers, which have the logical sizes.
+        unsafe { gemm_packed(m, k, n, a, b, acc, c.as_mut_ptr(), n) };
+    }
+
+    /// One plain matrixmultiply call on the whole of C, the bits to match.
+    #[allow(clippy::too_many_arguments)]
+    fn reference(
+        m: usize,
+        k: usize,
+        n: usize,
+        a: &[f32],
+        ta: Transpose,
+        b: &[f32],
+        tb: Transpose,
+        c: &mut [f32],
+        acc: bool,
+    ) {
+        let (rsa, csa) = operand_strides(m, k, ta);
+        let (rsb, csb) = operand_strides(k, n, tb);
+        let beta = if acc { 1.0 } else { 0.0 };
+        // SAFETY: as above.
+        unsafe {
+            matrixmultiply::sgemm(
+                m,
+                k,
+                n,
+                1.0,
+                a.as_ptr(),
+                rsa,
+                csa,
+                b.as_ptr(),
+                rsb,
+                csb,
+                beta,
+                c.as_mut_ptr(),
+                n as isize,
+                1,
+            )
+        };
+    }
+
+    #[test]
+    fn packed_matches_matrixmultiply_bit_for_bit() {
+        if !available() {
+            eprintln!("packed kernel not used on this CPU; skipping");
+            return;
+        }
+        let shapes = [
+            (1, 1, 1),
+            (1, 300, 37),
+            (37, 300, 1),
+            (5, 7, 3),
+            (6, 256, 16),
+            (13, 255, 17),
+            (8, 257, 8),
+            (45, 513, 50),
+            (150, 100, 33),
+            (200, 600, 70),
+            (7, 1000, 4100),
+        ];
+        for (m, k, n) in shapes {
+            for (ta, tb) in LAYOUTS {
+                let mut rng = SeededRng::new((m * 7 + k * 3 + n) as u64);
+                let a = rng.normal_vec(m * k);
+                let b = rng.normal_vec(k * n);
+                let c0 = rng.normal_vec(m * n);
+                for acc in [false, true] {
+                    let (mut x, mut y) = (c0.clone(), c0.clone());
+                    packed(m, k, n, &a, ta, &b, tb, &mut x, acc);
+                    reference(m, k, n, &a, ta, &b, tb, &mut y, acc);
+                    assert_eq!(bits(&x), bits(&y), "{m}x{k}x{n} {ta:?}{tb:?} acc={acc}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn signed_zeros_match_matrixmultiply() {
+        if !available() {
+            eprintln!("packed kernel not used on this CPU; skipping");
+            return;
+        }
+        // Products that underflow to -0 make some sums -0; added to a C of -0 that
+        // is the one case where matrixmultiply's edge tiles (`c + (ab + 0)`) and full
+        // tiles (`c + ab`) differ, and every element here hits one or the other.
+        let (m, k, n) = (21, 3, 27);
+        let a = vec![-1e-30f32; m * k];
+        let b = vec![1e-30f32; k * n];
+        let c0 = vec![-0.0f32; m * n];
+        let neg_zero = (-0.0f32).to_bits();
+        for (ta, tb) in LAYOUTS {
+            for acc in [false, true] {
+                let (mut x, mut y) = (c0.clone(), c0.clone());
+                packed(m, k, n, &a, ta, &b, tb, &mut x, acc);
+                reference(m, k, n, &a, ta, &b, tb, &mut y, acc);
+                // Both kinds of tile occur: -0 where full, +0 on the edges.
+                let negs = y.iter().filter(|v| v.to_bits() == neg_zero).count();
+                assert_eq!(
+                    negs,
+                    if acc { 16 * 24 } else { 0 },
+                    "{ta:?}{tb:?} acc={acc}"
+                );
+                assert_eq!(bits(&x), bits(&y), "{ta:?}{tb:?} acc={acc}");
+            }
+        }
+    }
+
+    #[test]
+    fn packed_matches_naive() {
+        if !available() {
+            eprintln!("packed kernel not used on this CPU; skipping");
+            return;
+        }
+        for (m, k, n) in [
+            (1, 1, 1),
+            (7, 33, 129),
+            (129, 7, 33),
+            (33, 300, 7),
+            (70, 520, 90),
+        ] {
+            for (ta, tb) in LAYOUTS {
+                let mut rng = SeededRng::new((m + k + n) as u64);
+                let a = rng.normal_vec(m * k);
+                let b = rng.normal_vec(k * n);
+                let c0 = rng.normal_vec(m * n);
+                for acc in [false, true] {
+                    let (mut x, mut y) = (c0.clone(), c0.clone());
+                    packed(m, k, n, &a, ta, &b, tb, &mut x, acc);
+                    gemm_naive(m, k, n, &a, ta, &b, tb, &mut y, acc);
+                    let tol = 1e-5 * (k as f32).sqrt() * 4.0;
+                    for (i, (p, q)) in x.iter().zip(&y).enumerate() {
+                        assert!(
+                            (p - q).abs() <= tol,
+                            "{m}x{k}x{n} {ta:?}{tb:?} acc={acc}: element {i}: {p} vs {q}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn gemm_gives_matrixmultiply_bits_at_any_thread_count() {
+        if !available() {
+            eprintln!("packed kernel not used on this CPU; skipping");
+            return;
+        }
+        let mm = Split {
+            packed: false,
+            small_m: 0,
+            ..Split::DEFAULT
+        };
+        let fine = Split {
+            min_macs: 0,
+            align: 8,
+            bands_per_thread: 4,
+            min_band: 8,
+            longer_side: false,
+            ..Split::DEFAULT
+        };
+        // Row split, column split, and ragged edges everywhere.
+        for (m, k, n) in [(301, 530, 90), (70, 300, 333), (100, 17, 100)] {
+            let mut rng = SeededRng::new((m * k + n) as u64);
+            let a = rng.normal_vec(m * k);
+            let b = rng.normal_vec(k * n);
+            let c0 = rng.normal_vec(m * n);
+            for (ta, tb) in LAYOUTS {
+                for acc in [false, true] {
+                    let run = |threads: usize, split: Split| {
+                        let mut c = c0.clone();
+                        pool(threads)
+                            .install(|| gemm_with(&split, m, k, n, &a, ta, &b, tb, &mut c, acc));
+                        bits(&c)
+                    };
+                    let want = run(1, mm);
+                    let what = format!("{m}x{k}x{n} {ta:?}{tb:?} acc={acc}");
+                    for threads in [1, 2, 3] {
+                        assert_eq!(
+                            want,
+                            run(threads, Split::DEFAULT),
+                            "{what} {threads} threads"
+                        );
+                    }
+                    assert_eq!(want, run(3, fine), "{what} fine bands");
+                }
+            }
+        }
+    }
+}
