@@ -1,15 +1,20 @@
 //! Single-precision matrix multiply: `C[M,N] (+)= op(A) · op(B)`, and its
 //! batched form.
 //!
-//! The fast path calls `matrixmultiply::sgemm` (which picks AVX2/AVX-512 kernels
-//! at run time) on blocks of C, and spreads the blocks over the rayon pool we are
-//! already inside. We split C ourselves rather than use matrixmultiply's own
-//! threading: PERF-BASELINES measured our split faster at every shape, and it
-//! keeps the result bitwise identical whatever the number of threads. That
-//! holds because matrixmultiply sums every element of C over `k` in the same
-//! order (its fixed `KC` blocks, one micro-kernel lane per element) wherever the
-//! element sits in the block it was handed, so cutting C into bands changes
-//! which call computes an element but never how.
+//! Three kernels, all giving the bits of matrixmultiply's AVX2+FMA kernel where
+//! that is the one it would run (AVX2+FMA without AVX-512): few rows of `A·Bᵀ` go to
+//! `small_m.rs`, which does not pack B; everything else to the packed 6×16 kernel of
+//! `packed.rs`; elsewhere `matrixmultiply::sgemm` itself (which picks AVX2/AVX-512
+//! kernels at run time).
+//!
+//! Threads: we split C ourselves rather than use matrixmultiply's own threading:
+//! PERF-BASELINES measured our split faster at every shape, and it keeps the result
+//! bitwise identical whatever the number of threads. That holds because every
+//! element of C is summed over `k` in the same order (fixed `KC` blocks, one
+//! micro-kernel lane per element) wherever the element sits in the block it was
+//! handed, so cutting C into bands changes which call computes an element but never
+//! how. The packed kernel cuts rows inside one call that packs B once for all
+//! threads; matrixmultiply gets one call per band of rows or columns.
 //!
 //! [`gemm_naive`] is the reference kernel the fast one is tested against.
 
@@ -67,6 +72,9 @@ pub struct Split {
     /// Use the 6×16 kernel of `packed.rs` instead of matrixmultiply where it gives
     /// the same bits (AVX2+FMA without AVX-512); `false` keeps matrixmultiply.
     pub packed: bool,
+    /// With the packed kernel, split rows over the pool inside one call that packs
+    /// B once for all threads, rather than one call per band packing its own.
+    pub shared_b: bool,
 }
 
 impl Split {
@@ -79,6 +87,7 @@ impl Split {
         longer_side: true,
         small_m: 64,
         packed: true,
+        shared_b: true,
     };
 
     /// Band size for cutting `len` rows (or columns) over `threads`, or `None`
@@ -157,6 +166,23 @@ pub fn gemm_with(
         return;
     }
     let by_rows = split.band(m, threads);
+    if mode.packed && split.shared_b && by_rows.is_some() {
+        let a = packed::Operand {
+            ptr: a.as_ptr(),
+            rs: rsa,
+            cs: csa,
+        };
+        let b = packed::Operand {
+            ptr: b.as_ptr(),
+            rs: rsb,
+            cs: csb,
+        };
+        // SAFETY: the strides describe the checked lengths; C is ours alone.
+        unsafe {
+            packed::gemm_packed_parallel(threads, m, k, n, a, b, accumulate, c.as_mut_ptr(), n)
+        };
+        return;
+    }
     let by_cols = split.band(n, threads);
     let cols_first = split.longer_side && n > m && by_cols.is_some();
     match (by_rows, by_cols) {
@@ -487,6 +513,7 @@ mod tests {
                     longer_side: false,
                     small_m: Split::DEFAULT.small_m,
                     packed: Split::DEFAULT.packed,
+                    shared_b: false,
                 };
                 assert_eq!(one, run(3, fine), "{m}x{n} {ta:?}{tb:?} fine bands");
             }

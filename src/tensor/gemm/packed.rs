@@ -32,7 +32,10 @@
 //! matrixmultiply runs that kernel (AVX2+FMA without AVX-512, as
 //! [`super::small_m`]); `packed_matches_matrixmultiply_bit_for_bit` checks it.
 
+use super::SendPtr;
+use rayon::prelude::*;
 use std::cell::RefCell;
+use std::thread::LocalKey;
 
 /// matrixmultiply's k-block for f32 (`archparam::S_KC`); the bits depend on it.
 const KC: usize = 256;
@@ -44,6 +47,8 @@ const NR: usize = 16;
 const MC: usize = 144;
 /// Columns of B packed per slab: `KC·NC·4` bytes = 4 MiB, in L3.
 const NC: usize = 4096;
+/// Most floats of B that [`gemm_packed_parallel`] packs at once (16 MiB, half of L3).
+const SHARED_B_FLOATS: usize = 4 << 20;
 /// Alignment of the packing buffers: one cache line, so a 16-float row of a B panel
 /// never straddles two lines.
 const ALIGN_FLOATS: usize = 16;
@@ -59,14 +64,70 @@ pub(super) struct Operand {
     pub cs: isize,
 }
 
+// SAFETY: an operand is only read, and only during the call it was handed to,
+// whose caller guarantees that its memory stays valid and unwritten meanwhile.
+unsafe impl Send for Operand {}
+unsafe impl Sync for Operand {}
+
+/// One call's operands: `C[M,N] (+)= A[M,K]·B[K,N]`, C row-major with row stride `ldc`.
+#[derive(Clone, Copy)]
+struct Problem {
+    m: usize,
+    k: usize,
+    n: usize,
+    a: Operand,
+    b: Operand,
+    accumulate: bool,
+    c: SendPtr,
+    ldc: usize,
+}
+
+impl Problem {
+    /// Floats of one packed A block.
+    fn a_len(&self) -> usize {
+        MC.min(self.m).div_ceil(MR) * MR * KC.min(self.k)
+    }
+
+    /// Floats of one packed B slab.
+    fn b_len(&self) -> usize {
+        NC.min(self.n).div_ceil(NR) * NR * KC.min(self.k)
+    }
+}
+
 thread_local! {
     /// Packing buffers reused across calls on this thread: fresh ones of a few MiB
-    /// would be page-faulted in on every call.
-    static BUFFERS: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+    /// would be page-faulted in on every call. A and B apart, because a thread
+    /// packs A for its rows while its B slab is shared by the whole call.
+    static A_BUF: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+    static B_BUF: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+}
+
+/// Runs `f` on a 64-byte aligned buffer of `len` floats taken from `cell`, or on a
+/// fresh one while `cell` is in use: a thread that waits inside [`gemm_packed_parallel`]
+/// may run another GEMM of the pool meanwhile.
+fn with_buffer<R>(
+    cell: &'static LocalKey<RefCell<Vec<f32>>>,
+    len: usize,
+    f: impl FnOnce(*mut f32) -> R,
+) -> R {
+    cell.with(|cell| {
+        let mut fresh = Vec::new();
+        let mut held = cell.try_borrow_mut();
+        let buf = match held.as_mut() {
+            Ok(buf) => &mut **buf,
+            Err(_) => &mut fresh,
+        };
+        if buf.len() < len + ALIGN_FLOATS {
+            buf.resize(len + ALIGN_FLOATS, 0.0);
+        }
+        let base = buf.as_mut_ptr();
+        // SAFETY: the offset is below ALIGN_FLOATS, so `len` floats remain after it.
+        f(unsafe { base.add(base.align_offset(ALIGN_FLOATS * 4)) })
+    })
 }
 
 /// `C[M,N] = A·B` (or `C += A·B` when `accumulate`) for logical `A[M,K]` and
-/// `B[K,N]`; C is row-major with row stride `ldc`. `m, k, n > 0`.
+/// `B[K,N]`, C row-major with row stride `ldc`, on the calling thread. `m, k, n > 0`.
 ///
 /// Safety: the operands must be valid for their strides over `[M,K]` and `[K,N]`,
 /// `c` for `[M, ldc]` with `n <= ldc`, nothing else may write C meanwhile, and
@@ -83,33 +144,39 @@ pub(super) unsafe fn gemm_packed(
     ldc: usize,
 ) {
     debug_assert!(m > 0 && k > 0 && n > 0 && n <= ldc);
-    let kc_max = KC.min(k);
-    let a_len = MC.min(m).div_ceil(MR) * MR * kc_max;
-    let b_len = NC.min(n).div_ceil(NR) * NR * kc_max;
-    let need = a_len + b_len + 2 * ALIGN_FLOATS;
-    let run = |buf: &mut Vec<f32>| {
-        if buf.len() < need {
-            buf.resize(need, 0.0);
-        }
-        let base = buf.as_mut_ptr();
-        let ap = base.add(base.align_offset(ALIGN_FLOATS * 4));
-        let bp = ap.add((a_len).div_ceil(ALIGN_FLOATS) * ALIGN_FLOATS);
-        // SAFETY: the buffers hold a_len and b_len floats after alignment; the
-        // caller's guarantees cover the operands and C.
-        unsafe { blocked(m, k, n, a, b, accumulate, c, ldc, ap, bp) };
+    let p = Problem {
+        m,
+        k,
+        n,
+        a,
+        b,
+        accumulate,
+        c: SendPtr(c),
+        ldc,
     };
-    // The buffer is only borrowed here, and `blocked` calls nothing that could
-    // come back; a failed borrow (never expected) just gets a fresh buffer.
-    BUFFERS.with(|cell| match cell.try_borrow_mut() {
-        Ok(mut buf) => run(&mut buf),
-        Err(_) => run(&mut Vec::new()),
+    with_buffer(&B_BUF, p.b_len(), |bp| {
+        for_each_block(&p, |jc, nc, pc, kc| {
+            // SAFETY: the buffer holds a slab; the caller's guarantees cover the rest.
+            unsafe {
+                pack_b(&p, bp, jc, pc, kc, 0, nc);
+                rows(&p, bp, jc, nc, pc, kc, 0, m);
+            }
+        })
     });
 }
 
-/// The loops around the micro-kernel; `ap` and `bp` are the packing buffers.
+/// [`gemm_packed`] spread over `threads` tasks of the current rayon pool that share
+/// one packed B. Per slab of columns, two parallel steps: the tasks pack a share of
+/// B's panels each, for every k block of the slab at once, then each computes a
+/// band of rows over all the k blocks in order, packing its own A. Two steps, not
+/// two per k block, because each step waits for the slowest task and for sleeping
+/// workers to wake. Where an element is computed never changes how, so the bits
+/// are those of [`gemm_packed`].
+///
+/// Safety: as for [`gemm_packed`].
 #[allow(clippy::too_many_arguments)]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn blocked(
+pub(super) unsafe fn gemm_packed_parallel(
+    threads: usize,
     m: usize,
     k: usize,
     n: usize,
@@ -118,50 +185,124 @@ unsafe fn blocked(
     accumulate: bool,
     c: *mut f32,
     ldc: usize,
-    ap: *mut f32,
-    bp: *mut f32,
 ) {
-    // matrixmultiply's edge tiles start at the last multiple of its 8×8 tile.
-    let (m8, n8) = (m / 8 * 8, n / 8 * 8);
-    let mut jc = 0;
-    while jc < n {
-        let nc = NC.min(n - jc);
-        let mut pc = 0;
-        while pc < k {
-            let kc = KC.min(k - pc);
-            let src = b.ptr.offset(pc as isize * b.rs + jc as isize * b.cs);
-            pack_block::<NR>(bp, src, b.cs, b.rs, nc, kc);
-            let store = pc == 0 && !accumulate;
-            let mut ic = 0;
-            while ic < m {
-                let mc = MC.min(m - ic);
-                let src = a.ptr.offset(ic as isize * a.rs + pc as isize * a.cs);
+    debug_assert!(m > 0 && k > 0 && n > 0 && n <= ldc && threads > 0);
+    let p = Problem {
+        m,
+        k,
+        n,
+        a,
+        b,
+        accumulate,
+        c: SendPtr(c),
+        ldc,
+    };
+    // All of k for a slab: narrow slabs when K is long, to bound the buffer.
+    let slab = (SHARED_B_FLOATS / k).max(NR) / NR * NR;
+    let slab = slab.min(n.div_ceil(NR) * NR);
+    let blocks = k.div_ceil(KC);
+    let block_len = slab * KC.min(k);
+    with_buffer(&B_BUF, blocks * block_len, |bp| {
+        let bp = SendPtr(bp);
+        for jc in (0..n).step_by(slab) {
+            let nc = slab.min(n - jc);
+            let per = nc.div_ceil(NR).div_ceil(threads) * NR;
+            (0..nc.div_ceil(per)).into_par_iter().for_each(|t| {
+                let j0 = t * per;
+                for (q, pc) in (0..k).step_by(KC).enumerate() {
+                    let kc = KC.min(k - pc);
+                    let dst = bp.get().wrapping_add(q * block_len);
+                    // SAFETY: each task packs its own panels of each block.
+                    unsafe { pack_b(&p, dst, jc, pc, kc, j0, nc.min(j0 + per)) };
+                }
+            });
+            let per = m.div_ceil(MR).div_ceil(threads) * MR;
+            (0..m.div_ceil(per)).into_par_iter().for_each(|t| {
+                let i0 = t * per;
+                for (q, pc) in (0..k).step_by(KC).enumerate() {
+                    let kc = KC.min(k - pc);
+                    let src = bp.get().wrapping_add(q * block_len);
+                    // SAFETY: each task writes its own rows of C, k blocks in
+                    // increasing order; B is packed and only read.
+                    unsafe { rows(&p, src, jc, nc, pc, kc, i0, m.min(i0 + per)) };
+                }
+            });
+        }
+    });
+}
+
+/// Calls `f(jc, nc, pc, kc)` for every slab of [`NC`] columns and, inside it,
+/// every block of [`KC`] values of k, in increasing k (the order the bits need).
+fn for_each_block(p: &Problem, mut f: impl FnMut(usize, usize, usize, usize)) {
+    for jc in (0..p.n).step_by(NC) {
+        for pc in (0..p.k).step_by(KC) {
+            f(jc, NC.min(p.n - jc), pc, KC.min(p.k - pc));
+        }
+    }
+}
+
+/// Packs columns `jc + j0 .. jc + j1` of B's k block `pc .. pc + kc` into their
+/// panels of the slab buffer `bp` (`j0` a multiple of [`NR`]). Safety: as for
+/// [`gemm_packed`], and `bp` holds the slab.
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn pack_b(p: &Problem, bp: *mut f32, jc: usize, pc: usize, kc: usize, j0: usize, j1: usize) {
+    let b = p.b;
+    let src = b.ptr.offset(pc as isize * b.rs + (jc + j0) as isize * b.cs);
+    pack_block::<NR>(bp.add(j0 / NR * kc * NR), src, b.cs, b.rs, j1 - j0, kc);
+}
+
+/// Rows `i0 .. i1` of the slab's columns for one k block: packs A block by block
+/// (into this thread's buffer) and runs the micro-kernel on every tile, B panel
+/// outer. Safety: as for [`pack_b`], B packed, and rows `i0 .. i1` of C are this
+/// caller's alone.
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn rows(
+    p: &Problem,
+    bp: *const f32,
+    jc: usize,
+    nc: usize,
+    pc: usize,
+    kc: usize,
+    i0: usize,
+    i1: usize,
+) {
+    // matrixmultiply's edge tiles start at the last multiple of its 8×8 tile of
+    // the whole call (band edges are multiples of 8, so bands do not move them).
+    let (m8, n8) = (p.m / 8 * 8, p.n / 8 * 8);
+    let store = pc == 0 && !p.accumulate;
+    let a = p.a;
+    let c = p.c.get();
+    with_buffer(&A_BUF, p.a_len(), |ap| {
+        for ic in (i0..i1).step_by(MC) {
+            let mc = MC.min(i1 - ic);
+            let src = a.ptr.offset(ic as isize * a.rs + pc as isize * a.cs);
+            // SAFETY (this block): the buffer holds one A block; tiles stay inside C.
+            unsafe {
                 pack_block::<MR>(ap, src, a.rs, a.cs, mc, kc);
-                for (jp, j0) in (jc..jc + nc).step_by(NR).enumerate() {
-                    for (ip, i0) in (ic..ic + mc).step_by(MR).enumerate() {
+                for (jp, j) in (jc..jc + nc).step_by(NR).enumerate() {
+                    for (ip, i) in (ic..ic + mc).step_by(MR).enumerate() {
                         let edge = Edge {
-                            rows: MR.min(m - i0),
-                            cols: NR.min(n - j0),
-                            full_rows: m8.saturating_sub(i0),
-                            full_cols: n8.saturating_sub(j0),
+                            rows: MR.min(i1 - i),
+                            cols: NR.min(p.n - j),
+                            full_rows: m8.saturating_sub(i),
+                            full_cols: n8.saturating_sub(j),
                         };
                         tile(
                             kc,
                             ap.add(ip * kc * MR),
                             bp.add(jp * kc * NR),
-                            c.add(i0 * ldc + j0),
-                            ldc,
+                            c.add(i * p.ldc + j),
+                            p.ldc,
                             store,
                             &edge,
                         );
                     }
                 }
-                ic += mc;
             }
-            pc += kc;
         }
-        jc += nc;
-    }
+    });
 }
 
 /// Packs `len` lines of `kc` values into consecutive panels of `W` lines
@@ -611,10 +752,23 @@ mod tests {
             bands_per_thread: 4,
             min_band: 8,
             longer_side: false,
+            shared_b: false,
             ..Split::DEFAULT
         };
-        // Row split, column split, and ragged edges everywhere.
-        for (m, k, n) in [(301, 530, 90), (70, 300, 333), (100, 17, 100)] {
+        // One call per band of rows or columns, each packing its own B.
+        let bands = Split {
+            shared_b: false,
+            ..Split::DEFAULT
+        };
+        // Shared B (rows split inside one call), bands of rows or columns, shared
+        // slabs narrower than N (K = 5000 gives slabs of 832 columns), and ragged
+        // edges everywhere.
+        for (m, k, n) in [
+            (301, 530, 90),
+            (70, 300, 333),
+            (100, 17, 100),
+            (40, 5000, 1000),
+        ] {
             let mut rng = SeededRng::new((m * k + n) as u64);
             let a = rng.normal_vec(m * k);
             let b = rng.normal_vec(k * n);
@@ -635,6 +789,9 @@ mod tests {
                             run(threads, Split::DEFAULT),
                             "{what} {threads} threads"
                         );
+                    }
+                    for threads in [2, 3] {
+                        assert_eq!(want, run(threads, bands), "{what} {threads} threads, bands");
                     }
                     assert_eq!(want, run(3, fine), "{what} fine bands");
                 }
