@@ -13,8 +13,11 @@
 //! element of C is summed over `k` in the same order (fixed `KC` blocks, one
 //! micro-kernel lane per element) wherever the element sits in the block it was
 //! handed, so cutting C into bands changes which call computes an element but never
-//! how. The packed kernel cuts rows inside one call that packs B once for all
-//! threads; matrixmultiply gets one call per band of rows or columns.
+//! how. Each band is one kernel call that packs its own operands: sharing one
+//! packed B between the threads (tried: one call, rows cut over the pool after
+//! packing B together) measured up to 25 % slower at 2 threads on small shapes and
+//! no faster on large ones, as the extra parallel step waits for the slower task
+//! and 6-row tiles balance worse than 16-aligned bands.
 //!
 //! [`gemm_naive`] is the reference kernel the fast one is tested against.
 
@@ -55,6 +58,8 @@ pub struct Split {
     pub min_macs: usize,
     /// Bands are rounded to this many rows (or columns), so that no band
     /// starts with a ragged micro-panel of the kernel (8 on AVX2, 16 on AVX-512).
+    /// A multiple of 8 also keeps matrixmultiply's 8×8 edge tiles, whose last
+    /// addition differs in the sign of a zero, where one call on all of C has them.
     pub align: usize,
     /// Bands per rayon thread. More than one lets work stealing even out a
     /// thread that was descheduled, at the price of packing B once more per band.
@@ -72,9 +77,6 @@ pub struct Split {
     /// Use the 6×16 kernel of `packed.rs` instead of matrixmultiply where it gives
     /// the same bits (AVX2+FMA without AVX-512); `false` keeps matrixmultiply.
     pub packed: bool,
-    /// With the packed kernel, split rows over the pool inside one call that packs
-    /// B once for all threads, rather than one call per band packing its own.
-    pub shared_b: bool,
 }
 
 impl Split {
@@ -87,7 +89,6 @@ impl Split {
         longer_side: true,
         small_m: 64,
         packed: true,
-        shared_b: true,
     };
 
     /// Band size for cutting `len` rows (or columns) over `threads`, or `None`
@@ -166,23 +167,6 @@ pub fn gemm_with(
         return;
     }
     let by_rows = split.band(m, threads);
-    if mode.packed && split.shared_b && by_rows.is_some() {
-        let a = packed::Operand {
-            ptr: a.as_ptr(),
-            rs: rsa,
-            cs: csa,
-        };
-        let b = packed::Operand {
-            ptr: b.as_ptr(),
-            rs: rsb,
-            cs: csb,
-        };
-        // SAFETY: the strides describe the checked lengths; C is ours alone.
-        unsafe {
-            packed::gemm_packed_parallel(threads, m, k, n, a, b, accumulate, c.as_mut_ptr(), n)
-        };
-        return;
-    }
     let by_cols = split.band(n, threads);
     let cols_first = split.longer_side && n > m && by_cols.is_some();
     match (by_rows, by_cols) {
@@ -418,7 +402,7 @@ pub fn gemm_naive(
     }
 }
 
-/// Helpers shared by the GEMM test modules (here, `batched.rs`, `small_m.rs`).
+/// Helpers shared by the GEMM test modules (here, `batched.rs`, `packed.rs`, `small_m.rs`).
 #[cfg(test)]
 pub(crate) mod test_util {
     /// A pool of exactly `threads` workers, for thread-count identity tests.
@@ -513,7 +497,6 @@ mod tests {
                     longer_side: false,
                     small_m: Split::DEFAULT.small_m,
                     packed: Split::DEFAULT.packed,
-                    shared_b: false,
                 };
                 assert_eq!(one, run(3, fine), "{m}x{n} {ta:?}{tb:?} fine bands");
             }

@@ -32,8 +32,6 @@
 //! matrixmultiply runs that kernel (AVX2+FMA without AVX-512, as
 //! [`super::small_m`]); `packed_matches_matrixmultiply_bit_for_bit` checks it.
 
-use super::SendPtr;
-use rayon::prelude::*;
 use std::cell::RefCell;
 use std::thread::LocalKey;
 
@@ -47,8 +45,8 @@ const NR: usize = 16;
 const MC: usize = 144;
 /// Columns of B packed per slab: `KC·NC·4` bytes = 4 MiB, in L3.
 const NC: usize = 4096;
-/// Most floats of B that [`gemm_packed_parallel`] packs at once (16 MiB, half of L3).
-const SHARED_B_FLOATS: usize = 4 << 20;
+/// Floats past a packing buffer's end that [`pack`] may overwrite (with zeros).
+const PACK_SLACK: usize = 8;
 /// Alignment of the packing buffers: one cache line, so a 16-float row of a B panel
 /// never straddles two lines.
 const ALIGN_FLOATS: usize = 16;
@@ -64,11 +62,6 @@ pub(super) struct Operand {
     pub cs: isize,
 }
 
-// SAFETY: an operand is only read, and only during the call it was handed to,
-// whose caller guarantees that its memory stays valid and unwritten meanwhile.
-unsafe impl Send for Operand {}
-unsafe impl Sync for Operand {}
-
 /// One call's operands: `C[M,N] (+)= A[M,K]·B[K,N]`, C row-major with row stride `ldc`.
 #[derive(Clone, Copy)]
 struct Problem {
@@ -78,7 +71,7 @@ struct Problem {
     a: Operand,
     b: Operand,
     accumulate: bool,
-    c: SendPtr,
+    c: *mut f32,
     ldc: usize,
 }
 
@@ -96,15 +89,15 @@ impl Problem {
 
 thread_local! {
     /// Packing buffers reused across calls on this thread: fresh ones of a few MiB
-    /// would be page-faulted in on every call. A and B apart, because a thread
-    /// packs A for its rows while its B slab is shared by the whole call.
+    /// would be page-faulted in on every call. A and B apart, as [`rows`] takes
+    /// A's while B's is held.
     static A_BUF: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
     static B_BUF: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
 }
 
 /// Runs `f` on a 64-byte aligned buffer of `len` floats taken from `cell`, or on a
-/// fresh one while `cell` is in use: a thread that waits inside [`gemm_packed_parallel`]
-/// may run another GEMM of the pool meanwhile.
+/// fresh one should `cell` be in use (nothing here calls back into a GEMM, so that
+/// is not expected).
 fn with_buffer<R>(
     cell: &'static LocalKey<RefCell<Vec<f32>>>,
     len: usize,
@@ -151,7 +144,7 @@ pub(super) unsafe fn gemm_packed(
         a,
         b,
         accumulate,
-        c: SendPtr(c),
+        c,
         ldc,
     };
     with_buffer(&B_BUF, p.b_len(), |bp| {
@@ -162,72 +155,6 @@ pub(super) unsafe fn gemm_packed(
                 rows(&p, bp, jc, nc, pc, kc, 0, m);
             }
         })
-    });
-}
-
-/// [`gemm_packed`] spread over `threads` tasks of the current rayon pool that share
-/// one packed B. Per slab of columns, two parallel steps: the tasks pack a share of
-/// B's panels each, for every k block of the slab at once, then each computes a
-/// band of rows over all the k blocks in order, packing its own A. Two steps, not
-/// two per k block, because each step waits for the slowest task and for sleeping
-/// workers to wake. Where an element is computed never changes how, so the bits
-/// are those of [`gemm_packed`].
-///
-/// Safety: as for [`gemm_packed`].
-#[allow(clippy::too_many_arguments)]
-pub(super) unsafe fn gemm_packed_parallel(
-    threads: usize,
-    m: usize,
-    k: usize,
-    n: usize,
-    a: Operand,
-    b: Operand,
-    accumulate: bool,
-    c: *mut f32,
-    ldc: usize,
-) {
-    debug_assert!(m > 0 && k > 0 && n > 0 && n <= ldc && threads > 0);
-    let p = Problem {
-        m,
-        k,
-        n,
-        a,
-        b,
-        accumulate,
-        c: SendPtr(c),
-        ldc,
-    };
-    // All of k for a slab: narrow slabs when K is long, to bound the buffer.
-    let slab = (SHARED_B_FLOATS / k).max(NR) / NR * NR;
-    let slab = slab.min(n.div_ceil(NR) * NR);
-    let blocks = k.div_ceil(KC);
-    let block_len = slab * KC.min(k);
-    with_buffer(&B_BUF, blocks * block_len, |bp| {
-        let bp = SendPtr(bp);
-        for jc in (0..n).step_by(slab) {
-            let nc = slab.min(n - jc);
-            let per = nc.div_ceil(NR).div_ceil(threads) * NR;
-            (0..nc.div_ceil(per)).into_par_iter().for_each(|t| {
-                let j0 = t * per;
-                for (q, pc) in (0..k).step_by(KC).enumerate() {
-                    let kc = KC.min(k - pc);
-                    let dst = bp.get().wrapping_add(q * block_len);
-                    // SAFETY: each task packs its own panels of each block.
-                    unsafe { pack_b(&p, dst, jc, pc, kc, j0, nc.min(j0 + per)) };
-                }
-            });
-            let per = m.div_ceil(MR).div_ceil(threads) * MR;
-            (0..m.div_ceil(per)).into_par_iter().for_each(|t| {
-                let i0 = t * per;
-                for (q, pc) in (0..k).step_by(KC).enumerate() {
-                    let kc = KC.min(k - pc);
-                    let src = bp.get().wrapping_add(q * block_len);
-                    // SAFETY: each task writes its own rows of C, k blocks in
-                    // increasing order; B is packed and only read.
-                    unsafe { rows(&p, src, jc, nc, pc, kc, i0, m.min(i0 + per)) };
-                }
-            });
-        }
     });
 }
 
@@ -273,8 +200,8 @@ unsafe fn rows(
     let (m8, n8) = (p.m / 8 * 8, p.n / 8 * 8);
     let store = pc == 0 && !p.accumulate;
     let a = p.a;
-    let c = p.c.get();
-    with_buffer(&A_BUF, p.a_len(), |ap| {
+    let c = p.c;
+    with_buffer(&A_BUF, p.a_len() + PACK_SLACK, |ap| {
         for ic in (i0..i1).step_by(MC) {
             let mc = MC.min(i1 - ic);
             let src = a.ptr.offset(ic as isize * a.rs + pc as isize * a.cs);
@@ -351,7 +278,8 @@ unsafe fn pack_block<const W: usize>(
 
 /// Packs `valid` (≤ `W`) lines of `kc` values into `dst[kc][W]`, zero past `valid`:
 /// `dst[q·W + w] = src[w·sw + q·sk]`. Safety: `src` is valid for those offsets and
-/// `dst` for `kc·W` floats; AVX2+FMA.
+/// `dst` for `kc·W` floats, plus [`PACK_SLACK`] when `W` is not a multiple of 8
+/// (zeros may be written there); AVX2+FMA.
 #[inline]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn pack<const W: usize>(
@@ -379,14 +307,17 @@ unsafe fn pack<const W: usize>(
     } else if sk == 1 {
         // Each line runs along k (A not transposed, or Bᵀ): transpose 8×8 blocks in
         // registers; element by element this took a sixth of the time at 1024³.
+        // With W = 6 each 8-lane store runs 2 lanes past its row; those lanes come
+        // from the zero rows past `lines`, and land on the next row (or panel, or the
+        // [`PACK_SLACK`] past the buffer) before it is written, so they cost nothing.
+        // A masked store instead made A's packing slower than matrixmultiply's.
         let k8 = kc / 8 * 8;
         for g in (0..valid).step_by(8) {
             let lines = 8.min(valid - g);
-            let width = 8.min(W - g);
             for q0 in (0..k8).step_by(8) {
                 let t = transposed8(src.offset(g as isize * sw).add(q0), sw, lines);
                 for (q, v) in t.iter().enumerate() {
-                    store_first(dst.add((q0 + q) * W + g), *v, width);
+                    std::arch::x86_64::_mm256_storeu_ps(dst.add((q0 + q) * W + g), *v);
                 }
             }
         }
@@ -450,21 +381,6 @@ unsafe fn transposed8(
     ]
 }
 
-/// Stores the first `width` (1..=8) lanes of `v` at `dst`. Safety: `dst` is valid
-/// for `width` floats; AVX2.
-#[inline]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn store_first(dst: *mut f32, v: std::arch::x86_64::__m256, width: usize) {
-    use std::arch::x86_64::*;
-    if width == 8 {
-        _mm256_storeu_ps(dst, v);
-    } else {
-        let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
-        let mask = _mm256_cmpgt_epi32(_mm256_set1_epi32(width as i32), lane);
-        _mm256_maskstore_ps(dst, mask, v);
-    }
-}
-
 /// Where a tile meets the edge of C and of matrixmultiply's full 8×8 tiles, counted
 /// from the tile's first row and column.
 struct Edge {
@@ -478,17 +394,13 @@ struct Edge {
     full_cols: usize,
 }
 
-/// One 6×16 tile: `kc` steps of k over a packed A panel (`[kc][6]`) and B panel
-/// (`[kc][16]`, 64-byte aligned), then written to C at `c` (row stride `ldc`):
-/// stored as `ab + 0` when `store`, else added.
+/// One tile of C: the full 6×16 kernel, or on the edges of C a narrower one that
+/// computes only the rows (and 8-column halves) that exist, so a ragged edge does
+/// not cost a whole tile (at M = 32, a sixth row of tiles with 2 real rows cost 12 %).
 ///
-/// Safety: the panels hold `kc` steps, `c` is valid for the tile's `edge.rows ×
-/// edge.cols` part, and the CPU has AVX2 and FMA.
+/// Safety: as for [`kernel`].
 #[inline]
 #[target_feature(enable = "avx2,fma")]
-// The accumulators are indexed [row][half] inside the k loop, with the B loads
-// hoisted out of the row loop; iterators would hide that.
-#[allow(clippy::needless_range_loop)]
 unsafe fn tile(
     kc: usize,
     a: *const f32,
@@ -498,28 +410,74 @@ unsafe fn tile(
     store: bool,
     edge: &Edge,
 ) {
+    macro_rules! go {
+        ($r:literal, $h:literal) => {
+            kernel::<$r, $h>(kc, a, b, c, ldc, store, edge)
+        };
+    }
+    match (edge.rows, edge.cols > 8) {
+        (6, true) => go!(6, 2),
+        (5, true) => go!(5, 2),
+        (4, true) => go!(4, 2),
+        (3, true) => go!(3, 2),
+        (2, true) => go!(2, 2),
+        (_, true) => go!(1, 2),
+        (6, false) => go!(6, 1),
+        (5, false) => go!(5, 1),
+        (4, false) => go!(4, 1),
+        (3, false) => go!(3, 1),
+        (2, false) => go!(2, 1),
+        (_, false) => go!(1, 1),
+    }
+}
+
+/// The first `R` rows and `8·H` columns of a 6×16 tile: `kc` steps of k over a
+/// packed A panel (`[kc][6]`) and B panel (`[kc][16]`, 64-byte aligned), then
+/// written to C at `c` (row stride `ldc`): stored as `ab + 0` when `store`, else
+/// added.
+///
+/// Safety: the panels hold `kc` steps, `c` is valid for the tile's `edge.rows ×
+/// edge.cols` part (at most `R × 8·H`), and the CPU has AVX2 and FMA.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+// The accumulators are indexed [row][half] inside the k loop, with the B loads
+// hoisted out of the row loop; iterators would hide that.
+#[allow(clippy::needless_range_loop)]
+unsafe fn kernel<const R: usize, const H: usize>(
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    store: bool,
+    edge: &Edge,
+) {
     use std::arch::x86_64::*;
+    debug_assert!(edge.rows <= R && edge.cols <= 8 * H);
     // C is touched once per k block, long after its lines left the cache; asking
     // for them now overlaps the misses with the FMAs instead of stalling the stores.
     // A 16-float row may straddle two lines.
     for r in 0..edge.rows {
         let row = c.wrapping_add(r * ldc);
         _mm_prefetch::<_MM_HINT_T0>(row as *const i8);
-        _mm_prefetch::<_MM_HINT_T0>(row.wrapping_add(NR - 1) as *const i8);
+        _mm_prefetch::<_MM_HINT_T0>(row.wrapping_add(8 * H - 1) as *const i8);
     }
-    let mut s = [[_mm256_setzero_ps(); 2]; MR];
+    let mut s = [[_mm256_setzero_ps(); H]; R];
     for q in 0..kc {
-        let b0 = _mm256_load_ps(b.add(q * NR));
-        let b1 = _mm256_load_ps(b.add(q * NR + 8));
-        for r in 0..MR {
+        let mut bv = [_mm256_setzero_ps(); H];
+        for (h, v) in bv.iter_mut().enumerate() {
+            *v = _mm256_load_ps(b.add(q * NR + 8 * h));
+        }
+        for r in 0..R {
             let av = _mm256_broadcast_ss(&*a.add(q * MR + r));
-            s[r][0] = _mm256_fmadd_ps(av, b0, s[r][0]);
-            s[r][1] = _mm256_fmadd_ps(av, b1, s[r][1]);
+            for h in 0..H {
+                s[r][h] = _mm256_fmadd_ps(av, bv[h], s[r][h]);
+            }
         }
     }
-    let inside = edge.rows == MR && edge.cols == NR;
+    let inside = edge.rows == R && edge.cols == 8 * H;
     // Adding goes through the scalar path where matrixmultiply's edge tiles are.
-    let plain = store || (edge.full_rows >= MR && edge.full_cols >= NR);
+    let plain = store || (edge.full_rows >= R && edge.full_cols >= 8 * H);
     if inside && plain {
         let zero = _mm256_setzero_ps();
         for (r, row) in s.iter().enumerate() {
@@ -537,8 +495,9 @@ unsafe fn tile(
     }
     let mut buf = [[0.0f32; NR]; MR];
     for (r, row) in s.iter().enumerate() {
-        _mm256_storeu_ps(buf[r].as_mut_ptr(), row[0]);
-        _mm256_storeu_ps(buf[r].as_mut_ptr().add(8), row[1]);
+        for (h, v) in row.iter().enumerate() {
+            _mm256_storeu_ps(buf[r].as_mut_ptr().add(8 * h), *v);
+        }
     }
     for (r, vals) in buf.iter().enumerate().take(edge.rows) {
         for (j, &x) in vals.iter().enumerate().take(edge.cols) {
@@ -752,22 +711,14 @@ mod tests {
             bands_per_thread: 4,
             min_band: 8,
             longer_side: false,
-            shared_b: false,
             ..Split::DEFAULT
         };
-        // One call per band of rows or columns, each packing its own B.
-        let bands = Split {
-            shared_b: false,
-            ..Split::DEFAULT
-        };
-        // Shared B (rows split inside one call), bands of rows or columns, shared
-        // slabs narrower than N (K = 5000 gives slabs of 832 columns), and ragged
-        // edges everywhere.
+        // Bands of rows, bands of columns, several k blocks, ragged edges everywhere.
         for (m, k, n) in [
             (301, 530, 90),
             (70, 300, 333),
             (100, 17, 100),
-            (40, 5000, 1000),
+            (40, 1100, 300),
         ] {
             let mut rng = SeededRng::new((m * k + n) as u64);
             let a = rng.normal_vec(m * k);
@@ -789,9 +740,6 @@ mod tests {
                             run(threads, Split::DEFAULT),
                             "{what} {threads} threads"
                         );
-                    }
-                    for threads in [2, 3] {
-                        assert_eq!(want, run(threads, bands), "{what} {threads} threads, bands");
                     }
                     assert_eq!(want, run(3, fine), "{what} fine bands");
                 }
