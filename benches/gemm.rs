@@ -4,8 +4,10 @@
 //! size from its default of 2). For each shape it prints the median GFLOP/s of
 //! our rayon-split GEMM, that figure as a share of the reference Xeon's
 //! 409 GFLOP/s 2-core AVX-512 peak and of this machine's own peak (measured
-//! below with an FMA loop), one plain single-threaded matrixmultiply call on
-//! this machine for a side-by-side ratio, and the matrixmultiply+rayon and MKL
+//! below with an FMA loop), the same split with matrixmultiply in place of the
+//! packed kernel (`Split::packed = false`), one plain single-threaded
+//! matrixmultiply call on this machine for a side-by-side ratio, and the
+//! matrixmultiply+rayon and MKL
 //! figures PERF-BASELINES recorded on the reference machine.
 
 mod common;
