@@ -1,21 +1,30 @@
 //! Single-precision matrix multiply: `C[M,N] (+)= op(A) · op(B)`, and its
 //! batched form.
 //!
-//! The fast path calls `matrixmultiply::sgemm` (which picks AVX2/AVX-512 kernels
-//! at run time) on blocks of C, and spreads the blocks over the rayon pool we are
-//! already inside. We split C ourselves rather than use matrixmultiply's own
-//! threading: PERF-BASELINES measured our split faster at every shape, and it
-//! keeps the result bitwise identical whatever the number of threads. That
-//! holds because matrixmultiply sums every element of C over `k` in the same
-//! order (its fixed `KC` blocks, one micro-kernel lane per element) wherever the
-//! element sits in the block it was handed, so cutting C into bands changes
-//! which call computes an element but never how.
+//! Three kernels, all giving the bits of matrixmultiply's AVX2+FMA kernel where
+//! that is the one it would run (AVX2+FMA without AVX-512): few rows of `A·Bᵀ` go to
+//! `small_m.rs`, which does not pack B; everything else to the packed 6×16 kernel of
+//! `packed.rs`; elsewhere `matrixmultiply::sgemm` itself (which picks AVX2/AVX-512
+//! kernels at run time).
+//!
+//! Threads: we split C ourselves rather than use matrixmultiply's own threading:
+//! PERF-BASELINES measured our split faster at every shape, and it keeps the result
+//! bitwise identical whatever the number of threads. That holds because every
+//! element of C is summed over `k` in the same order (fixed `KC` blocks, one
+//! micro-kernel lane per element) wherever the element sits in the block it was
+//! handed, so cutting C into bands changes which call computes an element but never
+//! how. Each band is one kernel call that packs its own operands: sharing one
+//! packed B between the threads (tried: one call, rows cut over the pool after
+//! packing B together) measured up to 25 % slower at 2 threads on small shapes and
+//! no faster on large ones, as the extra parallel step waits for the slower task
+//! and 6-row tiles balance worse than 16-aligned bands.
 //!
 //! [`gemm_naive`] is the reference kernel the fast one is tested against.
 
 use rayon::prelude::*;
 
 mod batched;
+mod packed;
 pub mod packed_b;
 mod small_m;
 pub use batched::gemm_batched;
@@ -50,6 +59,8 @@ pub struct Split {
     pub min_macs: usize,
     /// Bands are rounded to this many rows (or columns), so that no band
     /// starts with a ragged micro-panel of the kernel (8 on AVX2, 16 on AVX-512).
+    /// A multiple of 8 also keeps matrixmultiply's 8×8 edge tiles, whose last
+    /// addition differs in the sign of a zero, where one call on all of C has them.
     pub align: usize,
     /// Bands per rayon thread. More than one lets work stealing even out a
     /// thread that was descheduled, at the price of packing B once more per band.
@@ -64,6 +75,9 @@ pub struct Split {
     /// for the kernel of `small_m.rs`, which does not pack B and gives the same bits
     /// (0 turns it off).
     pub small_m: usize,
+    /// Use the 6×16 kernel of `packed.rs` instead of matrixmultiply where it gives
+    /// the same bits (AVX2+FMA without AVX-512); `false` keeps matrixmultiply.
+    pub packed: bool,
 }
 
 impl Split {
@@ -75,6 +89,7 @@ impl Split {
         min_band: 16,
         longer_side: true,
         small_m: 64,
+        packed: true,
     };
 
     /// Band size for cutting `len` rows (or columns) over `threads`, or `None`
@@ -142,11 +157,14 @@ pub fn gemm_with(
     }
     let (rsa, csa) = operand_strides(m, k, ta);
     let (rsb, csb) = operand_strides(k, n, tb);
-    let beta = if accumulate { 1.0 } else { 0.0 };
+    let mode = Mode {
+        accumulate,
+        packed: split.packed && small_m::available(),
+    };
     let c = &mut c[..m * n];
     if threads <= 1 || m * n * k < split.min_macs {
         // SAFETY: the strides describe exactly the lengths checked above.
-        unsafe { block(m, k, n, a, rsa, csa, b, rsb, csb, beta, c.as_mut_ptr(), n) };
+        unsafe { block(m, k, n, a, rsa, csa, b, rsb, csb, mode, c.as_mut_ptr(), n) };
         return;
     }
     let by_rows = split.band(m, threads);
@@ -155,15 +173,15 @@ pub fn gemm_with(
     match (by_rows, by_cols) {
         (Some(rows_per), _) if !cols_first => {
             // SAFETY: as documented on the function.
-            unsafe { row_bands(rows_per, m, k, n, a, rsa, csa, b, rsb, csb, beta, c) }
+            unsafe { row_bands(rows_per, m, k, n, a, rsa, csa, b, rsb, csb, mode, c) }
         }
         (_, Some(cols_per)) => {
             // SAFETY: as documented on the function.
-            unsafe { col_bands(cols_per, m, k, n, a, rsa, csa, b, rsb, csb, beta, c) }
+            unsafe { col_bands(cols_per, m, k, n, a, rsa, csa, b, rsb, csb, mode, c) }
         }
         _ => {
             // SAFETY: as in the single-call case above.
-            unsafe { block(m, k, n, a, rsa, csa, b, rsb, csb, beta, c.as_mut_ptr(), n) }
+            unsafe { block(m, k, n, a, rsa, csa, b, rsb, csb, mode, c.as_mut_ptr(), n) }
         }
     }
 }
@@ -183,7 +201,7 @@ unsafe fn row_bands(
     b: &[f32],
     rsb: isize,
     csb: isize,
-    beta: f32,
+    mode: Mode,
     c: &mut [f32],
 ) {
     debug_assert_eq!(c.len(), m * n);
@@ -204,7 +222,7 @@ unsafe fn row_bands(
                     b,
                     rsb,
                     csb,
-                    beta,
+                    mode,
                     c_band.as_mut_ptr(),
                     n,
                 )
@@ -227,7 +245,7 @@ unsafe fn col_bands(
     b: &[f32],
     rsb: isize,
     csb: isize,
-    beta: f32,
+    mode: Mode,
     c: &mut [f32],
 ) {
     debug_assert_eq!(c.len(), m * n);
@@ -249,7 +267,7 @@ unsafe fn col_bands(
                 &b[b_off..],
                 rsb,
                 csb,
-                beta,
+                mode,
                 c_ptr.get().add(c0),
                 n,
             )
@@ -268,7 +286,18 @@ impl SendPtr {
     }
 }
 
-/// One matrixmultiply call on a block; C is row-major with row stride `ldc`.
+/// How [`block`] computes: whether it adds to C, and whether with the kernel of
+/// `packed.rs` rather than matrixmultiply (same bits either way).
+#[derive(Clone, Copy)]
+struct Mode {
+    accumulate: bool,
+    packed: bool,
+}
+
+/// One kernel call on a block; C is row-major with row stride `ldc`. Safety: the
+/// strides describe `a` and `b` for the logical `[M, K]` and `[K, N]` operands,
+/// `c` holds `[M, ldc]` and no one else writes this block meanwhile; `mode.packed`
+/// only where `small_m::available()`.
 #[allow(clippy::too_many_arguments)]
 unsafe fn block(
     m: usize,
@@ -280,10 +309,26 @@ unsafe fn block(
     b: &[f32],
     rsb: isize,
     csb: isize,
-    beta: f32,
+    mode: Mode,
     c: *mut f32,
     ldc: usize,
 ) {
+    if mode.packed {
+        let a = packed::Operand {
+            ptr: a.as_ptr(),
+            rs: rsa,
+            cs: csa,
+        };
+        let b = packed::Operand {
+            ptr: b.as_ptr(),
+            rs: rsb,
+            cs: csb,
+        };
+        // SAFETY: as documented on the function; m, k, n > 0 (checked by gemm_with).
+        unsafe { packed::gemm_packed(m, k, n, a, b, mode.accumulate, c, ldc) };
+        return;
+    }
+    let beta = if mode.accumulate { 1.0 } else { 0.0 };
     matrixmultiply::sgemm(
         m,
         k,
@@ -358,7 +403,7 @@ pub fn gemm_naive(
     }
 }
 
-/// Helpers shared by the GEMM test modules (here, `batched.rs`, `small_m.rs`).
+/// Helpers shared by the GEMM test modules (here, `batched.rs`, `packed.rs`, `small_m.rs`).
 #[cfg(test)]
 pub(crate) mod test_util {
     /// A pool of exactly `threads` workers, for thread-count identity tests.
@@ -452,6 +497,7 @@ mod tests {
                     min_band: 8,
                     longer_side: false,
                     small_m: Split::DEFAULT.small_m,
+                    packed: Split::DEFAULT.packed,
                 };
                 assert_eq!(one, run(3, fine), "{m}x{n} {ta:?}{tb:?} fine bands");
             }
