@@ -248,6 +248,17 @@ impl WindowConditions {
         self.text.shape()[1]
     }
 
+    /// These rows with the text zeroed: the unconditional branch of classifier-free
+    /// guidance on its own (the second half of [`WindowConditions::with_unconditional`]).
+    pub fn unconditional(&self) -> WindowConditions {
+        let mut text = self.text.clone();
+        text.data_mut().fill(0.0);
+        WindowConditions {
+            text,
+            ..self.clone()
+        }
+    }
+
     /// These rows twice: first as they are, then with the text zeroed (the
     /// unconditional branch of classifier-free guidance, batched in one pass).
     pub fn with_unconditional(&self) -> WindowConditions {
@@ -330,6 +341,10 @@ mod tests {
     #[test]
     fn unconditional_copy_zeroes_only_the_text() {
         let c = WindowConditions::build(&[row(1, 3, 4)], 1, None);
+        let alone = c.unconditional();
+        assert!(alone.text.data().iter().all(|&x| x == 0.0));
+        assert_eq!(alone.history, c.history);
+        assert_eq!(alone.text_mask, c.text_mask);
         let u = c.with_unconditional();
         assert_eq!(u.rows(), 2);
         let n = c.history.numel();
