@@ -23,7 +23,48 @@
 
 use super::params::NamedTensors;
 use crate::tensor::Tensor;
+use rayon::prelude::*;
 use std::collections::BTreeMap;
+
+/// Elements per task of the optimiser's update (small tensors stay on one task).
+const CHUNK: usize = 1 << 15;
+
+/// The scalars of one AdamW step of one tensor, rounded to f32 as PyTorch rounds them.
+#[derive(Clone, Copy)]
+struct UpdateConstants {
+    decay: f32,
+    decoupled: bool,
+    w1: f32,
+    w1_rest: f32,
+    b2: f32,
+    one_minus_b2: f32,
+    bc2_sqrt: f32,
+    eps: f32,
+    neg_step_size: f32,
+}
+
+impl UpdateConstants {
+    /// The update of parameters `p`, moments `m`, `v` from gradients `grad`, element by
+    /// element (in torch's order of operations).
+    fn apply(self, p: &mut [f32], m: &mut [f32], v: &mut [f32], grad: &[f32]) {
+        let k = self;
+        for i in 0..p.len() {
+            let g = grad[i];
+            if k.decoupled {
+                p[i] *= k.decay;
+            }
+            // torch.lerp picks its formula by the size of the weight.
+            m[i] = if k.w1.abs() < 0.5 {
+                m[i] + k.w1 * (g - m[i])
+            } else {
+                g - (g - m[i]) * k.w1_rest
+            };
+            v[i] = v[i] * k.b2 + k.one_minus_b2 * g * g;
+            let denom = v[i].sqrt() / k.bc2_sqrt + k.eps;
+            p[i] += k.neg_step_size * m[i] / denom;
+        }
+    }
+}
 
 /// AdamW hyper-parameters (PyTorch's defaults, apart from the learning rate,
 /// which is passed to every step so a schedule can drive it).
@@ -122,24 +163,28 @@ impl AdamW {
         let eps = c.eps as f32;
         let decoupled = c.weight_decay != 0.0;
 
-        let p = param.data_mut();
-        let m = st.exp_avg.data_mut();
-        let v = st.exp_avg_sq.data_mut();
-        for i in 0..p.len() {
-            let g = grad.data()[i];
-            if decoupled {
-                p[i] *= decay;
-            }
-            // torch.lerp picks its formula by the size of the weight.
-            m[i] = if w1.abs() < 0.5 {
-                m[i] + w1 * (g - m[i])
-            } else {
-                g - (g - m[i]) * w1_rest
-            };
-            v[i] = v[i] * b2 + one_minus_b2 * g * g;
-            let denom = v[i].sqrt() / bc2_sqrt + eps;
-            p[i] += neg_step_size * m[i] / denom;
-        }
+        let k = UpdateConstants {
+            decay,
+            decoupled,
+            w1,
+            w1_rest,
+            b2,
+            one_minus_b2,
+            bc2_sqrt,
+            eps,
+            neg_step_size,
+        };
+        let (p, m, v) = (
+            param.data_mut(),
+            st.exp_avg.data_mut(),
+            st.exp_avg_sq.data_mut(),
+        );
+        // Every element is updated on its own, so chunks over the pool give the same bits.
+        p.par_chunks_mut(CHUNK)
+            .zip(m.par_chunks_mut(CHUNK))
+            .zip(v.par_chunks_mut(CHUNK))
+            .zip(grad.data().par_chunks(CHUNK))
+            .for_each(|(((p, m), v), g)| k.apply(p, m, v, g));
     }
 
     /// One step over every parameter in `params` that has an entry in `grads`
@@ -196,8 +241,10 @@ impl AdamW {
 /// NaN, as in PyTorch with `error_if_nonfinite=False`; callers that want to
 /// skip such a step check the returned value.
 pub fn clip_grad_norm(grads: &mut [&mut [f32]], max_norm: f32) -> f32 {
+    // One task per tensor, each summed in order, then the norms in tensor order: the
+    // same sums whatever the thread count.
     let per_tensor: Vec<f64> = grads
-        .iter()
+        .par_iter()
         .map(|g| {
             g.iter()
                 .map(|&x| (x as f64) * (x as f64))
@@ -207,11 +254,9 @@ pub fn clip_grad_norm(grads: &mut [&mut [f32]], max_norm: f32) -> f32 {
         .collect();
     let total = per_tensor.iter().map(|n| n * n).sum::<f64>().sqrt() as f32;
     let coef = (max_norm / (total + 1e-6)).min(1.0);
-    for g in grads.iter_mut() {
-        for x in g.iter_mut() {
-            *x *= coef;
-        }
-    }
+    grads
+        .par_iter_mut()
+        .for_each(|g| g.iter_mut().for_each(|x| *x *= coef));
     total
 }
 
@@ -234,6 +279,36 @@ mod tests {
         let m_hat = m / (1.0 - c.beta1.powi(t));
         let v_hat_root = (v / (1.0 - c.beta2.powi(t))).sqrt();
         [p - lr * m_hat / (v_hat_root + c.eps), m, v]
+    }
+
+    #[test]
+    fn update_and_clipping_give_the_same_bits_on_any_thread_count() {
+        // Larger than one task's chunk, so the pool really splits the tensor.
+        let n = 3 * CHUNK + 77;
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                let mut opt = AdamW::new(AdamWConfig {
+                    weight_decay: 0.01,
+                    ..AdamWConfig::default()
+                });
+                let mut p = Tensor::randn(&[n], 1);
+                let mut g1 = Tensor::randn(&[n], 2);
+                let mut g2 = Tensor::randn(&[7], 3);
+                let norm = clip_grad_norm(&mut [g1.data_mut(), g2.data_mut()], 0.5);
+                for _ in 0..3 {
+                    opt.update("w", 1e-3, &mut p, &g1);
+                }
+                let bits = |t: &Tensor| t.data().iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                (norm.to_bits(), bits(&p), bits(&g1), bits(&g2))
+            })
+        };
+        let one = run(1);
+        assert_eq!(one, run(2));
+        assert_eq!(one, run(3));
     }
 
     #[test]

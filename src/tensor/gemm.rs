@@ -5,7 +5,8 @@
 //! that is the one it would run (AVX2+FMA without AVX-512): few rows of `A·Bᵀ` go to
 //! `small_m.rs`, which does not pack B; everything else to the packed 6×16 kernel of
 //! `packed.rs`; elsewhere `matrixmultiply::sgemm` itself (which picks AVX2/AVX-512
-//! kernels at run time).
+//! kernels at run time). A fourth, `packed_b.rs`, takes a weight packed ahead of time
+//! and is called by inference through `autograd::packed_weights`, not from here.
 //!
 //! Threads: we split C ourselves rather than use matrixmultiply's own threading:
 //! PERF-BASELINES measured our split faster at every shape, and it keeps the result
