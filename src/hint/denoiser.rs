@@ -35,7 +35,7 @@ use crate::nn::timestep::TimestepEmbedder;
 use crate::tensor::{SeededRng, Tensor};
 use serde::{Deserialize, Serialize};
 
-mod cache;
+pub(crate) mod cache;
 mod memory;
 pub use cache::WindowCache;
 use memory::Memories;

@@ -598,38 +598,14 @@ mod tests {
 
     #[test]
     fn parallel_guidance_branches_give_the_batched_bits() {
-        use crate::hint::conditions::{PersonConditions, TextCondition, TEXT_DIM};
+        use crate::hint::denoiser::cache::fixtures;
         use crate::hint::denoiser::DenoiserConfig;
-        use crate::hint::features::D;
-        use std::sync::Arc;
         let mut rng = SeededRng::new(11);
-        let text = Arc::new(TextCondition {
-            words: Tensor::from_vec(rng.normal_vec(4 * TEXT_DIM), &[4, TEXT_DIM]),
-            sentence: rng.normal_vec(TEXT_DIM),
-        });
-        let rows: Vec<PersonConditions> = (0..3)
-            .map(|_| PersonConditions {
-                history: rng.normal_vec(H * D),
-                partners: (0..2).map(|_| (rng.normal_vec(H * D), [0.2; 9])).collect(),
-                text: text.clone(),
-                text_dropped: false,
-                seq_index: 2,
-                total_frames: 90,
-            })
-            .collect();
+        let rows = fixtures::three_rows(&mut rng, 4, false);
         let mut cfg = DenoiserConfig::preset("tiny", 8).unwrap();
         cfg.blocks = 2;
         let m = Denoiser::new(cfg, 5);
-        // Zero-initialised gates would hide the blocks: give every weight noise.
-        for (_, p) in crate::nn::module::named_params(&m, "") {
-            p.update(|t| {
-                let e = rng.normal_vec(t.numel());
-                t.data_mut()
-                    .iter_mut()
-                    .zip(e)
-                    .for_each(|(x, e)| *x += 0.1 * e);
-            });
-        }
+        fixtures::perturb(&m, &mut rng);
         let c = WindowConditions::build(&rows, cfg.max_partners, None);
         let diffusion = Diffusion::cosine(cfg.diffusion_steps);
         let pool = rayon::ThreadPoolBuilder::new()

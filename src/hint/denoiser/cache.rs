@@ -222,50 +222,68 @@ impl Block {
     }
 }
 
+/// Conditions and a perturbed model shared by the tests of the cached pass and of the
+/// guided sampler.
 #[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::autograd::no_grad;
+pub(crate) mod fixtures {
     use crate::hint::canonical::H;
     use crate::hint::conditions::{PersonConditions, TextCondition, TEXT_DIM};
-    use crate::hint::denoiser::DenoiserConfig;
+    use crate::hint::denoiser::Denoiser;
     use crate::hint::features::D;
     use crate::tensor::{SeededRng, Tensor};
     use std::sync::Arc;
 
-    #[test]
-    fn cached_steps_give_the_bits_of_the_plain_forward() {
-        let mut rng = SeededRng::new(8);
+    /// Three persons with two partners each, sharing one caption of `words` tokens;
+    /// the last one's text dropped when `drop_last`.
+    pub fn three_rows(rng: &mut SeededRng, words: usize, drop_last: bool) -> Vec<PersonConditions> {
         let text = Arc::new(TextCondition {
-            words: Tensor::from_vec(rng.normal_vec(5 * TEXT_DIM), &[5, TEXT_DIM]),
+            words: Tensor::from_vec(rng.normal_vec(words * TEXT_DIM), &[words, TEXT_DIM]),
             sentence: rng.normal_vec(TEXT_DIM),
         });
-        let rows: Vec<PersonConditions> = (0..3)
+        (0..3)
             .map(|i| PersonConditions {
                 history: rng.normal_vec(H * D),
                 partners: (0..2).map(|_| (rng.normal_vec(H * D), [0.3; 9])).collect(),
                 text: text.clone(),
-                text_dropped: i == 2,
+                text_dropped: drop_last && i == 2,
                 seq_index: 3,
                 total_frames: 120,
             })
-            .collect();
+            .collect()
+    }
+
+    /// Adds noise to every weight: the zero-initialised gates would hide the blocks.
+    pub fn perturb(m: &Denoiser, rng: &mut SeededRng) {
+        for (_, p) in crate::nn::module::named_params(m, "") {
+            p.update(|t| {
+                let e = rng.normal_vec(t.numel());
+                t.data_mut()
+                    .iter_mut()
+                    .zip(e)
+                    .for_each(|(x, e)| *x += 0.1 * e);
+            });
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::autograd::no_grad;
+    use crate::hint::denoiser::DenoiserConfig;
+    use crate::tensor::{SeededRng, Tensor};
+
+    #[test]
+    fn cached_steps_give_the_bits_of_the_plain_forward() {
+        let mut rng = SeededRng::new(8);
+        let rows = fixtures::three_rows(&mut rng, 5, true);
         let mut cfg = DenoiserConfig::preset("tiny", 8).unwrap();
         // Two blocks, so that a block before the last one is covered too.
         cfg.blocks = 2;
         for partners in [true, false] {
             cfg.switches.partners = partners;
             let m = Denoiser::new(cfg, 4);
-            // Zero-initialised gates would hide the blocks: give every weight noise.
-            for (_, p) in crate::nn::module::named_params(&m, "") {
-                p.update(|t| {
-                    let e = rng.normal_vec(t.numel());
-                    t.data_mut()
-                        .iter_mut()
-                        .zip(e)
-                        .for_each(|(x, e)| *x += 0.1 * e);
-                });
-            }
+            fixtures::perturb(&m, &mut rng);
             // The guidance branches as generation batches them: rows 3..6 repeat the
             // partners (and the shared text rows) of rows 0..3, so rows are shared.
             let c = WindowConditions::build(&rows, cfg.max_partners, None).with_unconditional();
