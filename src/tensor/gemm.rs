@@ -419,6 +419,31 @@ pub(crate) mod test_util {
     pub fn bits(v: &[f32]) -> Vec<u32> {
         v.iter().map(|x| x.to_bits()).collect()
     }
+
+    /// Runs `fast` and [`super::gemm_naive`] on one random `m×k×n` product (layouts
+    /// `ta`, `tb`, onto random C when `acc`) and asserts they agree within `4e-5·√k`.
+    pub fn assert_near_naive(
+        what: &str,
+        (m, k, n): (usize, usize, usize),
+        (ta, tb): (super::Transpose, super::Transpose),
+        acc: bool,
+        fast: impl FnOnce(&[f32], &[f32], &mut [f32]),
+    ) {
+        let mut rng = crate::tensor::SeededRng::new((m * 1000 + k * 10 + n) as u64);
+        let a = rng.normal_vec(m * k);
+        let b = rng.normal_vec(k * n);
+        let c0 = rng.normal_vec(m * n);
+        let (mut got, mut want) = (c0.clone(), c0);
+        fast(&a, &b, &mut got);
+        super::gemm_naive(m, k, n, &a, ta, &b, tb, &mut want, acc);
+        let tol = 1e-5 * (k as f32).sqrt().max(1.0) * 4.0;
+        for (i, (x, y)) in got.iter().zip(&want).enumerate() {
+            assert!(
+                (x - y).abs() <= tol,
+                "{what} {m}x{k}x{n} {ta:?}{tb:?} acc={acc}: element {i}: {x} vs {y}"
+            );
+        }
+    }
 }
 
 #[cfg(test)]
@@ -427,21 +452,9 @@ mod tests {
     use crate::tensor::SeededRng;
 
     fn check(m: usize, k: usize, n: usize, ta: Transpose, tb: Transpose, acc: bool) {
-        let mut rng = SeededRng::new((m * 1000 + k * 10 + n) as u64);
-        let a = rng.normal_vec(m * k);
-        let b = rng.normal_vec(k * n);
-        let c0 = rng.normal_vec(m * n);
-        let mut fast = c0.clone();
-        let mut slow = c0.clone();
-        gemm(m, k, n, &a, ta, &b, tb, &mut fast, acc);
-        gemm_naive(m, k, n, &a, ta, &b, tb, &mut slow, acc);
-        let tol = 1e-5 * (k as f32).sqrt().max(1.0) * 4.0;
-        for (i, (x, y)) in fast.iter().zip(&slow).enumerate() {
-            assert!(
-                (x - y).abs() <= tol,
-                "gemm {m}x{k}x{n} {ta:?}{tb:?} acc={acc}: element {i}: {x} vs {y}"
-            );
-        }
+        test_util::assert_near_naive("gemm", (m, k, n), (ta, tb), acc, |a, b, c| {
+            gemm(m, k, n, a, ta, b, tb, c, acc)
+        });
     }
 
     use crate::tensor::gemm::test_util::{bits, pool};

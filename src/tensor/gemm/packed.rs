@@ -520,8 +520,8 @@ unsafe fn kernel<const R: usize, const H: usize>(
 mod tests {
     use super::*;
     use crate::tensor::gemm::small_m::available;
-    use crate::tensor::gemm::test_util::{bits, pool};
-    use crate::tensor::gemm::{gemm_naive, gemm_with, operand_strides, Split, Transpose};
+    use crate::tensor::gemm::test_util::{assert_near_naive, bits, pool};
+    use crate::tensor::gemm::{gemm_with, operand_strides, Split, Transpose};
     use crate::tensor::SeededRng;
 
     const LAYOUTS: [(Transpose, Transpose); 4] = [
@@ -677,21 +677,10 @@ mod tests {
             (70, 520, 90),
         ] {
             for (ta, tb) in LAYOUTS {
-                let mut rng = SeededRng::new((m + k + n) as u64);
-                let a = rng.normal_vec(m * k);
-                let b = rng.normal_vec(k * n);
-                let c0 = rng.normal_vec(m * n);
                 for acc in [false, true] {
-                    let (mut x, mut y) = (c0.clone(), c0.clone());
-                    packed(m, k, n, &a, ta, &b, tb, &mut x, acc);
-                    gemm_naive(m, k, n, &a, ta, &b, tb, &mut y, acc);
-                    let tol = 1e-5 * (k as f32).sqrt() * 4.0;
-                    for (i, (p, q)) in x.iter().zip(&y).enumerate() {
-                        assert!(
-                            (p - q).abs() <= tol,
-                            "{m}x{k}x{n} {ta:?}{tb:?} acc={acc}: element {i}: {p} vs {q}"
-                        );
-                    }
+                    let run =
+                        |a: &[f32], b: &[f32], c: &mut [f32]| packed(m, k, n, a, ta, b, tb, c, acc);
+                    assert_near_naive("packed", (m, k, n), (ta, tb), acc, run);
                 }
             }
         }
