@@ -38,6 +38,9 @@
 use std::cell::RefCell;
 use std::thread::LocalKey;
 
+mod pack;
+use pack::pack_block;
+
 /// matrixmultiply's k-block for f32 (`archparam::S_KC`); the bits depend on it.
 const KC: usize = 256;
 /// Rows of C per micro-tile (one broadcast of A each).
@@ -235,155 +238,6 @@ unsafe fn rows(
     });
 }
 
-/// Packs `len` lines of `kc` values into consecutive panels of `W` lines
-/// (`dst[panel][kc][W]`, zero past the last line): line `w` starts at `src + w·sw`
-/// and steps by `sk` along k. Safety: as for [`pack`], over all the panels.
-#[inline]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn pack_block<const W: usize>(
-    dst: *mut f32,
-    src: *const f32,
-    sw: isize,
-    sk: isize,
-    len: usize,
-    kc: usize,
-) {
-    let full = len / W;
-    if sw == 1 && full > 1 {
-        // Lines are contiguous (B not transposed, or Aᵀ): walk each k row of the
-        // source once, across all panels. Panel by panel would read W floats from
-        // every row 4 KiB apart at 1024 columns, a stride the prefetchers miss.
-        for q in 0..kc {
-            let row = src.offset(q as isize * sk);
-            for p in 0..full {
-                let from = &*(row.add(p * W) as *const [f32; W]);
-                *(dst.add(p * kc * W + q * W) as *mut [f32; W]) = *from;
-            }
-        }
-        if len > full * W {
-            let line0 = full * W;
-            pack::<W>(
-                dst.add(full * kc * W),
-                src.add(line0),
-                sw,
-                sk,
-                len - line0,
-                kc,
-            );
-        }
-        return;
-    }
-    for (p, w0) in (0..len).step_by(W).enumerate() {
-        let from = src.offset(w0 as isize * sw);
-        pack::<W>(dst.add(p * kc * W), from, sw, sk, W.min(len - w0), kc);
-    }
-}
-
-/// Packs `valid` (≤ `W`) lines of `kc` values into `dst[kc][W]`, zero past `valid`:
-/// `dst[q·W + w] = src[w·sw + q·sk]`. Safety: `src` is valid for those offsets and
-/// `dst` for `kc·W` floats, plus [`PACK_SLACK`] when `W` is not a multiple of 8
-/// (zeros may be written there); AVX2+FMA.
-#[inline]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn pack<const W: usize>(
-    dst: *mut f32,
-    src: *const f32,
-    sw: isize,
-    sk: isize,
-    valid: usize,
-    kc: usize,
-) {
-    if valid < W {
-        std::ptr::write_bytes(dst, 0, kc * W);
-    }
-    if sw == 1 && valid == W {
-        // Lines are contiguous (B not transposed, or Aᵀ): one fixed-size row copy
-        // per k, which compiles to a few vector moves rather than a memcpy call.
-        for q in 0..kc {
-            let row = &*(src.offset(q as isize * sk) as *const [f32; W]);
-            *(dst.add(q * W) as *mut [f32; W]) = *row;
-        }
-    } else if sw == 1 {
-        for q in 0..kc {
-            std::ptr::copy_nonoverlapping(src.offset(q as isize * sk), dst.add(q * W), valid);
-        }
-    } else if sk == 1 {
-        // Each line runs along k (A not transposed, or Bᵀ): transpose 8×8 blocks in
-        // registers; element by element this took a sixth of the time at 1024³.
-        // With W = 6 each 8-lane store runs 2 lanes past its row; those lanes come
-        // from the zero rows past `lines`, and land on the next row (or panel, or the
-        // [`PACK_SLACK`] past the buffer) before it is written, so they cost nothing.
-        // A masked store instead made A's packing slower than matrixmultiply's.
-        let k8 = kc / 8 * 8;
-        for g in (0..valid).step_by(8) {
-            let lines = 8.min(valid - g);
-            for q0 in (0..k8).step_by(8) {
-                let t = transposed8(src.offset(g as isize * sw).add(q0), sw, lines);
-                for (q, v) in t.iter().enumerate() {
-                    std::arch::x86_64::_mm256_storeu_ps(dst.add((q0 + q) * W + g), *v);
-                }
-            }
-        }
-        for w in 0..valid {
-            let line = src.offset(w as isize * sw);
-            for q in k8..kc {
-                *dst.add(q * W + w) = *line.add(q);
-            }
-        }
-    } else {
-        for w in 0..valid {
-            let line = src.offset(w as isize * sw);
-            for q in 0..kc {
-                *dst.add(q * W + w) = *line.offset(q as isize * sk);
-            }
-        }
-    }
-}
-
-/// The 8×8 block whose row `l < lines` is `src[l·stride ..][..8]` (zero rows past
-/// `lines`), transposed: vector `q` holds element `q` of every row. Safety: those
-/// rows are readable; AVX2.
-#[inline]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn transposed8(
-    src: *const f32,
-    stride: isize,
-    lines: usize,
-) -> [std::arch::x86_64::__m256; 8] {
-    use std::arch::x86_64::*;
-    let mut r = [_mm256_setzero_ps(); 8];
-    for (l, v) in r.iter_mut().enumerate().take(lines) {
-        *v = _mm256_loadu_ps(src.offset(l as isize * stride));
-    }
-    // Pairs of rows interleaved, then quadruples, then the 128-bit halves swapped.
-    let t0 = _mm256_unpacklo_ps(r[0], r[1]);
-    let t1 = _mm256_unpackhi_ps(r[0], r[1]);
-    let t2 = _mm256_unpacklo_ps(r[2], r[3]);
-    let t3 = _mm256_unpackhi_ps(r[2], r[3]);
-    let t4 = _mm256_unpacklo_ps(r[4], r[5]);
-    let t5 = _mm256_unpackhi_ps(r[4], r[5]);
-    let t6 = _mm256_unpacklo_ps(r[6], r[7]);
-    let t7 = _mm256_unpackhi_ps(r[6], r[7]);
-    let u0 = _mm256_shuffle_ps::<0x44>(t0, t2);
-    let u1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
-    let u2 = _mm256_shuffle_ps::<0x44>(t1, t3);
-    let u3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
-    let u4 = _mm256_shuffle_ps::<0x44>(t4, t6);
-    let u5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
-    let u6 = _mm256_shuffle_ps::<0x44>(t5, t7);
-    let u7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
-    [
-        _mm256_permute2f128_ps::<0x20>(u0, u4),
-        _mm256_permute2f128_ps::<0x20>(u1, u5),
-        _mm256_permute2f128_ps::<0x20>(u2, u6),
-        _mm256_permute2f128_ps::<0x20>(u3, u7),
-        _mm256_permute2f128_ps::<0x31>(u0, u4),
-        _mm256_permute2f128_ps::<0x31>(u1, u5),
-        _mm256_permute2f128_ps::<0x31>(u2, u6),
-        _mm256_permute2f128_ps::<0x31>(u3, u7),
-    ]
-}
-
 /// Where a tile meets the edge of C and of matrixmultiply's full 8×8 tiles, counted
 /// from the tile's first row and column.
 struct Edge {
@@ -518,7 +372,6 @@ unsafe fn kernel<const R: usize, const H: usize>(
 
 #[cfg(test)]
 mod tests {
-    use super::*;
     use crate::tensor::gemm::small_m::available;
     use crate::tensor::gemm::test_util::{assert_near_naive, bits, pool};
     use crate::tensor::gemm::{gemm_with, operand_strides, Split, Transpose};
@@ -531,7 +384,33 @@ mod tests {
         (Transpose::T, Transpose::T),
     ];
 
-    /// One direct call of the packed kernel on the whole of C.
+    /// One call of the chosen kernel on the whole of C, through [`super::super::block`]:
+    /// the packed kernel, or plain matrixmultiply (the bits to match).
+    #[allow(clippy::too_many_arguments)]
+    fn call(
+        packed: bool,
+        m: usize,
+        k: usize,
+        n: usize,
+        a: &[f32],
+        ta: Transpose,
+        b: &[f32],
+        tb: Transpose,
+        c: &mut [f32],
+        acc: bool,
+    ) {
+        let (rsa, csa) = operand_strides(m, k, ta);
+        let (rsb, csb) = operand_strides(k, n, tb);
+        let mode = super::super::Mode {
+            accumulate: acc,
+            packed,
+        };
+        // SAFETY: the strides describe the buffers, which have the logical sizes; the
+        // packed kernel is only asked for where `available()` was checked.
+        unsafe { super::super::block(m, k, n, a, rsa, csa, b, rsb, csb, mode, c.as_mut_ptr(), n) };
+    }
+
+    /// [`call`] of the packed kernel.
     #[allow(clippy::too_many_arguments)]
     fn packed(
         m: usize,
@@ -544,23 +423,10 @@ mod tests {
         c: &mut [f32],
         acc: bool,
     ) {
-        let (rsa, csa) = operand_strides(m, k, ta);
-        let (rsb, csb) = operand_strides(k, n, tb);
-        let a = Operand {
-            ptr: a.as_ptr(),
-            rs: rsa,
-            cs: csa,
-        };
-        let b = Operand {
-            ptr: b.as_ptr(),
-            rs: rsb,
-            cs: csb,
-        };
-        // SAFETY: the strides describe the buffers, which have the logical sizes.
-        unsafe { gemm_packed(m, k, n, a, b, acc, c.as_mut_ptr(), n) };
+        call(true, m, k, n, a, ta, b, tb, c, acc)
     }
 
-    /// One plain matrixmultiply call on the whole of C, the bits to match.
+    /// [`call`] of matrixmultiply.
     #[allow(clippy::too_many_arguments)]
     fn reference(
         m: usize,
@@ -573,28 +439,7 @@ mod tests {
         c: &mut [f32],
         acc: bool,
     ) {
-        let (rsa, csa) = operand_strides(m, k, ta);
-        let (rsb, csb) = operand_strides(k, n, tb);
-        let beta = if acc { 1.0 } else { 0.0 };
-        // SAFETY: as above.
-        unsafe {
-            matrixmultiply::sgemm(
-                m,
-                k,
-                n,
-                1.0,
-                a.as_ptr(),
-                rsa,
-                csa,
-                b.as_ptr(),
-                rsb,
-                csb,
-                beta,
-                c.as_mut_ptr(),
-                n as isize,
-                1,
-            )
-        };
+        call(false, m, k, n, a, ta, b, tb, c, acc)
     }
 
     #[test]
