@@ -21,11 +21,12 @@
 mod activation;
 mod layer_norm;
 mod softmax;
+mod special;
 
 pub use activation::{
-    erf, erf_naive, exp, gelu_erf_backward_slice, gelu_erf_naive, gelu_erf_slice,
-    gelu_erf_with_grad_slice, gelu_tanh_backward_slice, gelu_tanh_naive, gelu_tanh_slice,
-    gelu_tanh_with_grad_slice, silu_backward_slice, silu_naive, silu_slice, silu_with_grad_slice,
+    gelu_erf_backward_slice, gelu_erf_naive, gelu_erf_slice, gelu_erf_with_grad_slice,
+    gelu_tanh_backward_slice, gelu_tanh_naive, gelu_tanh_slice, gelu_tanh_with_grad_slice,
+    silu_backward_slice, silu_naive, silu_slice, silu_with_grad_slice,
 };
 pub use layer_norm::{
     layer_norm_backward, layer_norm_backward_rows, layer_norm_naive, layer_norm_rows,
@@ -34,6 +35,7 @@ pub use layer_norm::{
 pub use softmax::{
     log_softmax_backward_rows, log_softmax_rows, softmax_backward_rows, softmax_naive, softmax_rows,
 };
+pub use special::{erf, erf_naive, exp};
 
 use super::Tensor;
 use rayon::prelude::*;
